@@ -1,0 +1,88 @@
+"""The ``lato`` command line: one subcommand per stage, each with --help."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+EXIT_ASSETS_FAILED = 3
+
+
+def _add_normalize_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("curation filters and per-asset guards")
+    g.add_argument("--min-faces", type=int, default=1, help="filter assets with fewer faces after cleaning (default 1)")
+    g.add_argument("--max-faces", type=int, default=2_000_000, help="filter assets with more faces after cleaning (default 2,000,000)")
+    g.add_argument("--max-components", type=int, default=None, help="filter assets with more connected components (default: no limit)")
+    g.add_argument("--max-bytes", type=int, default=512 << 20, help="fail files larger than this without reading them (default 512 MiB)")
+    g.add_argument("--timeout", type=float, default=300.0, help="per-asset time limit in seconds (default 300)")
+    g.add_argument("--max-memory-gb", type=float, default=8.0, help="per-asset memory limit in GiB (default 8)")
+    g.add_argument("--no-isolate", action="store_true", help="run assets in this process (no time/memory guard; for debugging)")
+    p.add_argument("--max-failed", type=int, default=0,
+                   help=f"exit {EXIT_ASSETS_FAILED} when more than this many assets fail (default 0; -1: never)")
+
+
+def normalize_config(args):
+    from pipeline.normalize import NormalizeConfig
+
+    return NormalizeConfig(min_faces=args.min_faces, max_faces=args.max_faces, max_components=args.max_components,
+                           max_bytes=args.max_bytes, timeout_s=args.timeout, max_memory_gb=args.max_memory_gb,
+                           isolate=not args.no_isolate)
+
+
+def cmd_normalize(args) -> int:
+    from pipeline.runner import run_normalize
+
+    summary = run_normalize(args.inputs, args.out, normalize_config(args))
+    print(summary.text())
+    return _exit_code(summary.counts.get("failed", 0), args.max_failed)
+
+
+def _exit_code(n_failed: int, max_failed: int) -> int:
+    return EXIT_ASSETS_FAILED if max_failed >= 0 and n_failed > max_failed else 0
+
+
+def cmd_show(args) -> int:
+    from pipeline.show import show_asset
+
+    arrays = show_asset(args.dir, args.asset_id, args.npz)
+    for key, value in arrays.items():
+        print(f"{key:20s} {str(value.shape):18s} {value.dtype}")
+    print(f"wrote {args.npz}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="lato", description="LATO-style mesh dataset pipeline.")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("normalize", help="load, clean and normalize assets; write assets.parquet and meshes/",
+                       description="Load every asset, clean it without requiring watertightness, normalize it into "
+                                   "[-0.5, 0.5]^3 and write DIR/assets.parquet (one row per input) and DIR/meshes/.")
+    p.add_argument("inputs", nargs="+", metavar="INPUT", help="mesh files, folders (recursive) or manifests (.jsonl/.csv/.parquet with a 'path' column)")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    _add_normalize_options(p)
+    p.set_defaults(func=cmd_normalize)
+
+    p = sub.add_parser("show", help="write one asset's arrays to an .npz file",
+                       description="Write the arrays of ASSET_ID in DIR (vertices, faces, and what later stages stored) to an .npz.")
+    p.add_argument("dir", metavar="DIR")
+    p.add_argument("asset_id", metavar="ASSET_ID")
+    p.add_argument("--npz", required=True, metavar="PATH")
+    p.set_defaults(func=cmd_show)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    from pipeline.inputs import InputError
+
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (InputError, FileNotFoundError, KeyError, ValueError) as err:
+        msg = err.args[0] if isinstance(err, KeyError) and err.args else err
+        print(f"lato {args.command}: error: {msg}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,82 @@
+"""Reading and writing a dataset folder's tables (``assets.parquet``, ``meshes/``).
+
+The folder layout and the columns are specified in ``pipeline.format``; this module only moves
+rows between numpy/dicts and those files.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+
+from pipeline import format as fmt
+
+ASSETS_FILE = "assets.parquet"
+MESHES_DIR = "meshes"
+MESHES_PER_FILE_BYTES = 256 << 20
+MESH_ROW_GROUP = 16
+
+
+def write_assets(out_dir: str, records: list[dict]) -> str:
+    rows = sorted(records, key=lambda r: r["input_index"])
+    for r in rows:
+        r.setdefault("reason", "")
+        r.setdefault("duplicate_of", "")
+        r.setdefault("mesh_file", "")
+    path = os.path.join(out_dir, ASSETS_FILE)
+    fmt.write_table_atomic(fmt.table_from_rows(rows, fmt.ASSETS_SCHEMA), path)
+    return path
+
+
+def read_assets(out_dir: str) -> list[dict]:
+    path = os.path.join(out_dir, ASSETS_FILE)
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"{path} not found: is {out_dir!r} the --out folder of `lato normalize` or `lato shards`?")
+    table = pq.read_table(path)
+    fmt.check_schema(table.schema, fmt.ASSETS_SCHEMA, path)
+    return table.to_pylist()
+
+
+def write_meshes(out_dir: str, meshes: list[tuple[dict, np.ndarray, np.ndarray]]) -> dict[str, str]:
+    """Write (record, vertices, faces) in the given order into meshes/meshes-NNNNN.parquet files.
+
+    Files are cut when they pass MESHES_PER_FILE_BYTES; returns {asset_id: relative file path}.
+    """
+    where, batch, size, n = {}, [], 0, 0
+    for rec, v, f in meshes:
+        batch.append(fmt.mesh_row(rec["asset_id"], v, f, rec["center"], rec["scale"]))
+        size += v.nbytes + f.nbytes
+        if size >= MESHES_PER_FILE_BYTES:
+            where.update(_write_mesh_file(out_dir, n, batch))
+            batch, size, n = [], 0, n + 1
+    if batch:
+        where.update(_write_mesh_file(out_dir, n, batch))
+    return where
+
+
+def _write_mesh_file(out_dir: str, n: int, rows: list[dict]) -> dict[str, str]:
+    rel = os.path.join(MESHES_DIR, f"meshes-{n:05d}.parquet")
+    table = fmt.table_from_rows(rows, fmt.MESHES_SCHEMA)
+    fmt.write_table_atomic(table, os.path.join(out_dir, rel), row_group_size=MESH_ROW_GROUP)
+    return {r["asset_id"]: rel for r in rows}
+
+
+def read_mesh(out_dir: str, asset_id: str, mesh_file: str) -> tuple[np.ndarray, np.ndarray]:
+    """(vertices (N,3) float32, faces (M,3) int32) of one asset from its meshes/ file."""
+    path = os.path.join(out_dir, mesh_file)
+    table = pq.read_table(path, filters=pc.field("asset_id") == asset_id)
+    if table.num_rows != 1:
+        raise KeyError(f"{path} holds {table.num_rows} rows for asset {asset_id} (expected 1)")
+    return fmt.decode_mesh_row(table.to_pylist()[0])
+
+
+def find_asset(records: list[dict], asset_id: str) -> dict:
+    for r in records:
+        if r["asset_id"] == asset_id:
+            return r
+    close = [r["asset_id"] for r in records if r["asset_id"].startswith(asset_id[:6])][:5]
+    hint = f"; ids starting alike: {close}" if close else ""
+    raise KeyError(f"asset {asset_id!r} is not in this dataset{hint}")

@@ -1,0 +1,156 @@
+"""The on-disk format, written down in one place: every table's columns, dtypes and meaning.
+
+Writers build tables with these schemas and readers check them; the README's format section is
+generated from the same ``FIELDS`` docs (``lato format``). Large arrays are little-endian binary
+blobs (list columns decode about ten times slower); their dtype and shape rules are in ``BLOBS``.
+Bump ``SCHEMA_VERSION`` on any change a reader could notice.
+"""
+
+from __future__ import annotations
+
+import os
+import uuid
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+SCHEMA_VERSION = 1
+COMPRESSION = "zstd"
+
+# ---------------------------------------------------------------------------------------------
+# assets.parquet: one row per input asset, whatever happened to it
+
+_ASSET_FIELDS = [
+    ("asset_id", pa.string(), "uid from the manifest, else the first 32 hex digits of sha256(file bytes)"),
+    ("input_index", pa.int64(), "position in the run's input order (decides which duplicate is first)"),
+    ("source", pa.string(), "manifest 'source' column, else the path as given"),
+    ("path", pa.string(), "file path read"),
+    ("license", pa.string(), "manifest 'license' column ('' when absent)"),
+    ("uid", pa.string(), "manifest 'uid' column ('' when absent)"),
+    ("status", pa.string(), "ok | failed | filtered | duplicate"),
+    ("reason", pa.string(), "why the asset is not ok ('' only when ok); filtered: 'rule: detail'"),
+    ("duplicate_of", pa.string(), "asset_id of the first asset with identical id or cleaned geometry"),
+    ("format", pa.string(), "format read from the content (glb, gltf, obj, ply, stl, off)"),
+    ("source_bytes", pa.int64(), "file size"),
+    ("source_sha256", pa.string(), "sha256 of the file bytes"),
+    ("n_geometries", pa.int64(), "distinct triangle geometries in the scene"),
+    ("n_instances", pa.int64(), "geometry instances flattened (node instances + GPU instances)"),
+    ("skipped_primitives", pa.string(), "JSON {kind: count} of non-triangle primitives skipped (points, lines)"),
+    ("raw_vertices", pa.int64(), "vertices after flattening, before cleaning"),
+    ("raw_faces", pa.int64(), "triangles after flattening, before cleaning"),
+    ("removed_out_of_range_faces", pa.int64(), "faces with an index < 0 or >= raw_vertices"),
+    ("removed_nonfinite_faces", pa.int64(), "faces touching a NaN/Inf vertex"),
+    ("nonfinite_vertices", pa.int64(), "NaN/Inf vertices in the input"),
+    ("welded_vertices", pa.int64(), "vertices merged into another at a bit-identical position"),
+    ("removed_degenerate_faces", pa.int64(), "faces repeating a vertex after welding"),
+    ("removed_zero_area_faces", pa.int64(), "faces with area <= 1e-12 * max_extent^2"),
+    ("removed_duplicate_faces", pa.int64(), "faces with the vertex set of an earlier face (any winding)"),
+    ("removed_unreferenced_vertices", pa.int64(), "vertices no kept face uses"),
+    ("n_vertices", pa.int64(), "vertices after cleaning"),
+    ("n_faces", pa.int64(), "faces after cleaning"),
+    ("n_edges", pa.int64(), "unique undirected edges after cleaning"),
+    ("boundary_edges", pa.int64(), "edges used by exactly one face"),
+    ("nonmanifold_edges", pa.int64(), "edges used by three or more faces"),
+    ("nonmanifold_vertices", pa.int64(), "non-two-manifold vertices (pymeshlab)"),
+    ("n_components", pa.int64(), "connected components (pymeshlab)"),
+    ("n_holes", pa.int64(), "boundary loops (pymeshlab; null unless two-manifold)"),
+    ("is_watertight", pa.bool_(), "every edge used by exactly two faces"),
+    ("is_two_manifold", pa.bool_(), "no non-manifold edge or vertex (pymeshlab)"),
+    ("is_manifold", pa.bool_(), "closed oriented 2-manifold accepted by manifold3d"),
+    ("genus", pa.int64(), "pymeshlab genus (null unless two-manifold)"),
+    ("manifold_genus", pa.int64(), "manifold3d genus (null unless is_manifold)"),
+    ("surface_area", pa.float64(), "area of the normalized mesh"),
+    ("center", pa.list_(pa.float64(), 3), "bounding-box centre in source units: original = normalized * scale + center"),
+    ("scale", pa.float64(), "largest bounding-box extent in source units"),
+    ("geometry_hash", pa.string(), "sha256 of the cleaned geometry, independent of vertex/face order"),
+    ("mesh_file", pa.string(), "file under meshes/ that holds the cleaned mesh ('' unless ok)"),
+    ("seconds", pa.float64(), "wall time spent on this asset by the normalize stage"),
+]
+
+ASSETS_SCHEMA = pa.schema([pa.field(n, t) for n, t, _ in _ASSET_FIELDS], metadata={"schema_version": str(SCHEMA_VERSION)})
+
+# ---------------------------------------------------------------------------------------------
+# meshes/*.parquet: the cleaned, normalized meshes (the sampling stage's input)
+
+_MESH_FIELDS = [
+    ("asset_id", pa.string(), "the asset"),
+    ("n_vertices", pa.int64(), "N"),
+    ("n_faces", pa.int64(), "M"),
+    ("vertices", pa.binary(), "blob (N, 3) <f4: normalized positions in [-0.5, 0.5]^3"),
+    ("faces", pa.binary(), "blob (M, 3) <i4: triangle vertex indices"),
+    ("center", pa.list_(pa.float64(), 3), "as in assets.parquet"),
+    ("scale", pa.float64(), "as in assets.parquet"),
+]
+
+MESHES_SCHEMA = pa.schema([pa.field(n, t) for n, t, _ in _MESH_FIELDS], metadata={"schema_version": str(SCHEMA_VERSION)})
+
+# ---------------------------------------------------------------------------------------------
+# blobs
+
+
+def to_blob(array: np.ndarray, dtype: str) -> bytes:
+    """Little-endian bytes of ``array`` cast to ``dtype`` (e.g. '<f4')."""
+    return np.ascontiguousarray(array, dtype=np.dtype(dtype)).tobytes()
+
+
+def from_blob(blob: bytes, dtype: str, width: int | None = None) -> np.ndarray:
+    """The array a blob holds: (n,) or (n, width). Zero-copy, read-only."""
+    a = np.frombuffer(blob, dtype=np.dtype(dtype))
+    return a if width is None else a.reshape(-1, width)
+
+
+def mesh_row(asset_id: str, vertices: np.ndarray, faces: np.ndarray, center, scale: float) -> dict:
+    return {"asset_id": asset_id, "n_vertices": len(vertices), "n_faces": len(faces),
+            "vertices": to_blob(vertices, "<f4"), "faces": to_blob(faces, "<i4"),
+            "center": [float(c) for c in center], "scale": float(scale)}
+
+
+def decode_mesh_row(row: dict) -> tuple[np.ndarray, np.ndarray]:
+    """(vertices (N,3) float32, faces (M,3) int32) of a meshes/ or shards/ row."""
+    return from_blob(row["vertices"], "<f4", 3), from_blob(row["faces"], "<i4", 3)
+
+
+# ---------------------------------------------------------------------------------------------
+# writing and checking
+
+
+def table_from_rows(rows: list[dict], schema: pa.Schema) -> pa.Table:
+    cols = {f.name: [r.get(f.name) for r in rows] for f in schema}
+    return pa.Table.from_pydict(cols, schema=schema)
+
+
+def write_table_atomic(table: pa.Table, path: str, *, row_group_size: int | None = None) -> None:
+    """Write a Parquet file under a temporary name in the same folder, then rename it into place."""
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    tmp = f"{path}.tmp-{uuid.uuid4().hex[:8]}"
+    try:
+        pq.write_table(table, tmp, compression=COMPRESSION, row_group_size=row_group_size,
+                       write_statistics=["asset_id"] if "asset_id" in table.column_names else True)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def check_schema(actual: pa.Schema, expected: pa.Schema, where: str) -> None:
+    """Raise ValueError naming ``where`` when columns or types differ from the spec."""
+    if actual.metadata and actual.metadata.get(b"schema_version") not in (None, str(SCHEMA_VERSION).encode()):
+        raise ValueError(f"{where}: schema_version {actual.metadata[b'schema_version'].decode()} != {SCHEMA_VERSION} (re-run with this version)")
+    want = [(f.name, f.type) for f in expected]
+    got = [(f.name, f.type) for f in actual]
+    if got != want:
+        missing = [n for n, _ in want if n not in dict(got)]
+        extra = [n for n, _ in got if n not in dict(want)]
+        wrong = [n for n, t in want if n in dict(got) and dict(got)[n] != t]
+        raise ValueError(f"{where}: schema differs from the spec (missing {missing}, unexpected {extra}, wrong type {wrong})")
+
+
+def format_doc() -> str:
+    """Markdown tables of every column (kept in the README)."""
+    out = []
+    for title, fields in (("assets.parquet", _ASSET_FIELDS), ("meshes/*.parquet", _MESH_FIELDS)):
+        out.append(f"#### `{title}`\n\n| column | type | meaning |\n|---|---|---|")
+        out.extend(f"| `{n}` | {t} | {d} |" for n, t, d in fields)
+        out.append("")
+    return "\n".join(out)

@@ -1,0 +1,119 @@
+"""Run one asset's work in a forked child with a wall-clock limit and a memory limit.
+
+A pathological asset (an endless loop in a parser, a header that asks for terabytes) must end as a
+failed asset with its reason, never hang or kill the process that runs many assets (a Dask worker
+among them). ``os.fork`` is used directly rather than ``multiprocessing`` because Dask worker
+processes are daemonic and may not start ``multiprocessing`` children.
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+import resource
+import select
+import signal
+import time
+import traceback
+from dataclasses import dataclass
+from typing import Any, Callable
+
+from pipeline.errors import AssetError, FilteredAsset
+
+_READ_CHUNK = 1 << 20
+
+
+@dataclass
+class GuardLimits:
+    timeout_s: float = 300.0
+    max_memory_bytes: int = 8 << 30  # address space the child may add to what the parent already maps
+
+
+def run_guarded(fn: Callable[..., Any], *args, limits: GuardLimits | None) -> Any:
+    """``fn(*args)`` in a child process; its exceptions are re-raised here.
+
+    A timeout, a memory blow-up or a crash raises AssetError with the reason. With ``limits=None``
+    the function runs in this process (for debugging and for callers that isolate otherwise).
+    """
+    if limits is None:
+        return fn(*args)
+    read_fd, write_fd = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # child
+        os.close(read_fd)
+        _child(fn, args, limits, write_fd)
+    os.close(write_fd)
+    try:
+        payload, timed_out = _read_all(read_fd, limits.timeout_s)
+    finally:
+        os.close(read_fd)
+    if timed_out:
+        os.kill(pid, signal.SIGKILL)
+    _, status = os.waitpid(pid, 0)
+    if timed_out:
+        raise AssetError(f"timed out after {limits.timeout_s:g} s (per-asset time limit, --timeout)")
+    if not payload:
+        raise AssetError(_death_reason(status, limits))
+    kind, value = pickle.loads(payload)
+    if kind == "ok":
+        return value
+    raise value
+
+
+def _child(fn, args, limits: GuardLimits, fd: int) -> None:
+    code = 0
+    try:
+        _limit_memory(limits.max_memory_bytes)
+        try:
+            result = ("ok", fn(*args))
+        except (AssetError, FilteredAsset) as err:
+            result = ("raise", err)
+        except MemoryError:
+            result = ("raise", AssetError(f"ran out of memory (per-asset limit {limits.max_memory_bytes / 2**30:.1f} GiB, --max-memory-gb)"))
+        except Exception as err:  # an unexpected bug: keep the traceback's last line for the reason
+            tb = traceback.extract_tb(err.__traceback__)[-1]
+            where = f"{os.path.basename(tb.filename)}:{tb.lineno}"
+            result = ("raise", AssetError(f"internal error {type(err).__name__}: {err} (at {where})"))
+        data = pickle.dumps(result, protocol=pickle.HIGHEST_PROTOCOL)
+        view = memoryview(data)
+        while view:
+            n = os.write(fd, view[:_READ_CHUNK])
+            view = view[n:]
+    except BaseException:
+        code = 1
+    finally:
+        os._exit(code)
+
+
+def _limit_memory(extra: int) -> None:
+    with open("/proc/self/statm") as fh:
+        mapped = int(fh.read().split()[0]) * resource.getpagesize()
+    limit = mapped + extra
+    resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
+
+
+def _read_all(fd: int, timeout_s: float) -> tuple[bytes, bool]:
+    deadline = time.monotonic() + timeout_s
+    chunks = []
+    while True:
+        left = deadline - time.monotonic()
+        if left <= 0:
+            return b"", True
+        ready, _, _ = select.select([fd], [], [], left)
+        if not ready:
+            return b"", True
+        chunk = os.read(fd, _READ_CHUNK)
+        if not chunk:
+            return b"".join(chunks), False
+        chunks.append(chunk)
+
+
+def _death_reason(status: int, limits: GuardLimits) -> str:
+    if os.WIFSIGNALED(status):
+        sig = os.WTERMSIG(status)
+        if sig == signal.SIGKILL:
+            return "killed (SIGKILL; most likely out of memory)"
+        if sig == signal.SIGSEGV:
+            return f"crashed (SIGSEGV) while processing; probably over the per-asset memory limit of {limits.max_memory_bytes / 2**30:.1f} GiB or a parser bug"
+        return f"crashed (signal {signal.Signals(sig).name})"
+    return f"worker child exited with status {os.WEXITSTATUS(status)} without a result (often out of memory)"

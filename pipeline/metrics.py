@@ -1,0 +1,248 @@
+"""Mesh evaluation metrics shared by every evaluation in the pipeline.
+
+Conventions follow Occupancy Networks (Mescheder et al. 2019):
+
+* Surfaces are compared through uniform-by-area point samples with their
+  face normals (``sample_for_metrics``).
+* ``cd_l1``  = 1/2 (mean d_ab + mean d_ba), d = Euclidean nearest-neighbour
+  distance from each point of one sample to the other sample.
+* ``cd_l2``  = 1/2 (mean d_ab^2 + mean d_ba^2).
+* ``hd``     = max(max d_ab, max d_ba)  (symmetric Hausdorff of the samples).
+* ``nc``     = 1/2 (mean |cos| a->b + mean |cos| b->a), the cosine taken
+  between a point's normal and the normal of its nearest neighbour in the
+  other sample.  The absolute value makes NC independent of face orientation.
+
+All distances are in the units of the input vertices; normalise the meshes
+(e.g. to the unit cube) before calling if comparable numbers are wanted.
+
+Sampling noise.  ``mesh_distance_metrics`` samples the prediction with
+``seed`` and the ground truth with ``seed + 1`` (independent PCG64 streams,
+as numpy hashes integer seeds through SeedSequence).  Consequences:
+
+* the ground-truth sample depends only on (gt mesh, n_points, seed), so it is
+  identical for every prediction evaluated with the same seed (fair, cacheable);
+* CD(mesh, mesh) is small but NOT zero: it measures the sampling noise floor,
+  about 0.5 * sqrt(area / n_points) for CD-L1 (two independent uniform samples
+  on a surface of that area), e.g. ~2.4e-3 for the unit-size Stanford bunny
+  (area 2.3) at 100k points, and ~area / (pi * n_points) for CD-L2.
+
+Face-set metrics (``face_sets_metrics``) compare faces as unordered vertex
+index triples, i.e. they assume both meshes index the same vertex array.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+_PACK_BITS = 21  # three 21-bit indices fit in a non-negative int64
+
+
+# --------------------------------------------------------------------------
+# Surface sampling
+# --------------------------------------------------------------------------
+
+def _check_mesh(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Validate and convert a mesh.
+
+    vertices: (N, 3) float -> (N, 3) float64; faces: (M, 3) int -> (M, 3) int64.
+    Raises ValueError on bad shapes, out-of-range indices, or no faces.
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces)
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise ValueError(f"vertices must have shape (N, 3), got {v.shape}")
+    if f.size == 0:
+        raise ValueError("mesh has no faces: cannot sample its surface")
+    if f.ndim != 2 or f.shape[1] != 3 or not np.issubdtype(f.dtype, np.integer):
+        raise ValueError(f"faces must be an integer array of shape (M, 3), got {f.dtype} {f.shape}")
+    f = f.astype(np.int64, copy=False)
+    if f.min() < 0 or f.max() >= len(v):
+        raise ValueError(f"face indices must lie in [0, {len(v)}), got [{f.min()}, {f.max()}]")
+    return v, f
+
+
+def _face_cross(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """Un-normalised face normals (b - a) x (c - a): (M, 3) float64, |.| = 2 * area."""
+    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    return np.cross(b - a, c - a)
+
+
+def sample_for_metrics(
+    vertices: np.ndarray, faces: np.ndarray, n: int = 100_000, seed: int = 0
+) -> tuple[np.ndarray, np.ndarray]:
+    """Uniform-by-area surface samples with their unit face normals.
+
+    vertices: (N, 3) float; faces: (M, 3) int.  Deterministic given ``seed``
+    (numpy Generator with PCG64).  Zero-area faces never receive samples.
+    Returns (points (n, 3) float64, normals (n, 3) float64, unit length).
+    Raises ValueError if the mesh has no faces or zero (or non-finite) area.
+    """
+    v, f = _check_mesh(vertices, faces)
+    if n <= 0:
+        raise ValueError(f"n must be positive, got {n}")
+    cross = _face_cross(v, f)
+    dbl_area = np.linalg.norm(cross, axis=1)
+    keep = dbl_area > 0
+    total = dbl_area[keep].sum()
+    if not np.isfinite(total) or total <= 0:
+        raise ValueError(f"mesh has zero or non-finite surface area ({total / 2}): cannot sample")
+    f, cross, dbl_area = f[keep], cross[keep], dbl_area[keep]
+
+    rng = np.random.Generator(np.random.PCG64(seed))
+    cdf = np.cumsum(dbl_area)
+    idx = np.searchsorted(cdf, rng.random(n) * cdf[-1], side="right")
+    idx = np.minimum(idx, len(f) - 1)  # guard the u * total == total rounding edge
+    r1 = np.sqrt(rng.random(n))[:, None]
+    r2 = rng.random(n)[:, None]
+    a, b, c = v[f[idx, 0]], v[f[idx, 1]], v[f[idx, 2]]
+    points = (1.0 - r1) * a + r1 * (1.0 - r2) * b + r1 * r2 * c
+    normals = cross[idx] / dbl_area[idx, None]
+    return points, normals
+
+
+# --------------------------------------------------------------------------
+# Point-set and mesh distance metrics
+# --------------------------------------------------------------------------
+
+def _unit(nrm: np.ndarray) -> np.ndarray:
+    """Normalise rows of (K, 3) float; zero rows stay zero.  Returns (K, 3) float64."""
+    nrm = np.asarray(nrm, dtype=np.float64)
+    length = np.linalg.norm(nrm, axis=1, keepdims=True)
+    return np.divide(nrm, length, out=np.zeros_like(nrm), where=length > 0)
+
+
+def _one_side(src_pts, src_nrm, dst_pts, dst_nrm) -> tuple[np.ndarray, np.ndarray]:
+    """NN distances src->dst (K,) float64 and |cos| of matched normals (K,) float64."""
+    dist, idx = cKDTree(dst_pts).query(src_pts, k=1, workers=-1)
+    cos = np.abs(np.einsum("ij,ij->i", src_nrm, dst_nrm[idx]))
+    return dist, np.minimum(cos, 1.0)
+
+
+def point_metrics(
+    a_pts: np.ndarray, a_nrm: np.ndarray, b_pts: np.ndarray, b_nrm: np.ndarray
+) -> dict[str, float]:
+    """Chamfer-L1/L2, Hausdorff and normal consistency between two oriented point sets.
+
+    a_pts: (Na, 3) float, a_nrm: (Na, 3) float; b_pts: (Nb, 3) float,
+    b_nrm: (Nb, 3) float.  Normals are re-normalised here (zero normals count
+    as |cos| = 0).  Returns {'cd_l1', 'cd_l2', 'hd', 'nc'} as Python floats;
+    see the module docstring for the definitions.
+    """
+    arrays = [np.asarray(x, dtype=np.float64) for x in (a_pts, a_nrm, b_pts, b_nrm)]
+    for name, x in zip(("a_pts", "a_nrm", "b_pts", "b_nrm"), arrays):
+        if x.ndim != 2 or x.shape[1] != 3 or len(x) == 0:
+            raise ValueError(f"{name} must have shape (K, 3) with K > 0, got {x.shape}")
+    a_pts, a_nrm, b_pts, b_nrm = arrays
+    if len(a_pts) != len(a_nrm) or len(b_pts) != len(b_nrm):
+        raise ValueError("each point set needs exactly one normal per point")
+    d_ab, c_ab = _one_side(a_pts, _unit(a_nrm), b_pts, _unit(b_nrm))
+    d_ba, c_ba = _one_side(b_pts, _unit(b_nrm), a_pts, _unit(a_nrm))
+    return {
+        "cd_l1": float(0.5 * (d_ab.mean() + d_ba.mean())),
+        "cd_l2": float(0.5 * (np.square(d_ab).mean() + np.square(d_ba).mean())),
+        "hd": float(max(d_ab.max(), d_ba.max())),
+        "nc": float(0.5 * (c_ab.mean() + c_ba.mean())),
+    }
+
+
+def mesh_distance_metrics(
+    pred_vertices: np.ndarray,
+    pred_faces: np.ndarray,
+    gt_vertices: np.ndarray,
+    gt_faces: np.ndarray,
+    n_points: int = 100_000,
+    seed: int = 0,
+) -> dict[str, float]:
+    """Sampled-surface metrics between a predicted and a ground-truth mesh.
+
+    pred_vertices: (N1, 3) float, pred_faces: (M1, 3) int; gt_vertices:
+    (N2, 3) float, gt_faces: (M2, 3) int.  ``n_points`` samples per mesh;
+    pred is sampled with ``seed``, gt with ``seed + 1`` (see module docstring).
+    Returns {'cd_l1', 'cd_l2', 'hd', 'nc'} (floats) from ``point_metrics``.
+    """
+    a_pts, a_nrm = sample_for_metrics(pred_vertices, pred_faces, n_points, seed)
+    b_pts, b_nrm = sample_for_metrics(gt_vertices, gt_faces, n_points, seed + 1)
+    return point_metrics(a_pts, a_nrm, b_pts, b_nrm)
+
+
+# --------------------------------------------------------------------------
+# Face-set metrics
+# --------------------------------------------------------------------------
+
+def _as_faces(faces: np.ndarray) -> np.ndarray:
+    """(F, 3) int (F may be 0; an empty array of any shape is allowed) -> (F, 3) int64 row-sorted."""
+    f = np.asarray(faces)
+    if f.size == 0:
+        return np.zeros((0, 3), dtype=np.int64)
+    if f.ndim != 2 or f.shape[1] != 3 or not np.issubdtype(f.dtype, np.integer):
+        raise ValueError(f"faces must be an integer array of shape (F, 3), got {f.dtype} {f.shape}")
+    if f.min() < 0:
+        raise ValueError("face indices must be non-negative")
+    return np.sort(f.astype(np.int64, copy=False), axis=1)
+
+
+def face_keys(*faces: np.ndarray, force_void: bool = False) -> tuple[np.ndarray, ...]:
+    """One int64 key per face, equal iff the faces have the same vertex set.
+
+    Each argument: (F_i, 3) int, non-negative.  Returns a tuple of (F_i,)
+    int64 arrays whose keys are comparable ACROSS the arguments (vertex order
+    within a face is ignored).  If every index is < 2**21 the sorted triple is
+    packed as i<<42 | j<<21 | k; otherwise (or with ``force_void``) rows are
+    viewed as 24-byte void scalars and replaced by their joint unique rank.
+    """
+    sorted_faces = [_as_faces(f) for f in faces]
+    top = max((int(f.max()) for f in sorted_faces if len(f)), default=0)
+    if top < (1 << _PACK_BITS) and not force_void:
+        return tuple((f[:, 0] << 42) | (f[:, 1] << 21) | f[:, 2] for f in sorted_faces)
+    stacked = np.ascontiguousarray(np.concatenate(sorted_faces))
+    rows = stacked.view(np.dtype((np.void, 3 * stacked.itemsize))).ravel()
+    inverse = np.unique(rows, return_inverse=True)[1].reshape(-1).astype(np.int64)
+    return tuple(np.split(inverse, np.cumsum([len(f) for f in sorted_faces])[:-1]))
+
+
+def sorted_unique(x: np.ndarray) -> np.ndarray:
+    """Sorted distinct values of a 1-D array: (K,) -> (K',) same dtype.
+
+    Sort + neighbour compare; much faster than ``np.unique`` on numpy 2.4
+    for large int64 arrays.
+    """
+    x = np.sort(np.asarray(x).ravel())
+    if len(x) == 0:
+        return x
+    keep = np.empty(len(x), dtype=bool)
+    keep[0] = True
+    np.not_equal(x[1:], x[:-1], out=keep[1:])
+    return x[keep]
+
+
+def _ratio(num: int, den: int) -> float:
+    """num / den with 0/0 := 1.0 and x/0 := 0.0."""
+    if den == 0:
+        return 1.0 if num == 0 else 0.0
+    return num / den
+
+
+def face_sets_metrics(pred_faces: np.ndarray, gt_faces: np.ndarray) -> dict[str, float | int]:
+    """Recall / precision of predicted faces against ground-truth faces.
+
+    pred_faces: (F1, 3) int; gt_faces: (F2, 3) int, indexing the SAME vertex
+    array.  Faces are unordered vertex triples (orientation and rotation are
+    ignored) and are compared as SETS: duplicates count once, so
+    ``n_pred_faces`` / ``n_gt_faces`` are the numbers of distinct triples.
+    recall = n_matched / n_gt_faces, precision = n_matched / n_pred_faces,
+    with 0/0 defined as 1.0 (nothing to find, nothing wrong) and x/0 as 0.0
+    (kept for completeness: n_matched <= both counts, so x/0 cannot occur).
+    Returns {'face_recall', 'face_precision' (float), 'n_pred_faces',
+    'n_gt_faces', 'n_matched' (int)}.
+    """
+    kp, kg = face_keys(pred_faces, gt_faces)
+    up, ug = sorted_unique(kp), sorted_unique(kg)
+    matched = int(np.intersect1d(up, ug, assume_unique=True).size)
+    return {
+        "face_recall": _ratio(matched, len(ug)),
+        "face_precision": _ratio(matched, len(up)),
+        "n_pred_faces": int(len(up)),
+        "n_gt_faces": int(len(ug)),
+        "n_matched": matched,
+    }

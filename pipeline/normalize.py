@@ -1,0 +1,143 @@
+"""The normalize stage: one input asset -> one ``assets.parquet`` record and, when ok, a clean mesh.
+
+``normalize_asset`` never raises for a bad asset: the record's ``status`` (ok / failed / filtered)
+and ``reason`` say what happened. The heavy work runs under ``pipeline.guard`` so a hang or a
+memory blow-up ends this asset only. ``mark_duplicates`` runs over the records of a whole run, in
+input order, because "duplicate of the first" needs the global order.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from pipeline.clean import CleanMesh, clean_and_normalize, face_areas, geometry_hash
+from pipeline.errors import AssetError
+from pipeline.guard import GuardLimits, run_guarded
+from pipeline.inputs import AssetRef
+from pipeline.load import load_asset
+from pipeline.topology import topology_stats
+
+
+@dataclass(frozen=True)
+class NormalizeConfig:
+    """Curation filters and per-asset guards (all part of the run's config hash)."""
+
+    min_faces: int = 1
+    max_faces: int = 2_000_000
+    max_components: int | None = None
+    max_bytes: int = 512 << 20
+    timeout_s: float = 300.0
+    max_memory_gb: float = 8.0
+    isolate: bool = True  # run each asset in a forked child (set False only to debug)
+
+    def limits(self) -> GuardLimits | None:
+        return GuardLimits(self.timeout_s, int(self.max_memory_gb * 2**30)) if self.isolate else None
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def preload() -> None:
+    """Import the heavy libraries once in the parent, so forked children do not each pay for it."""
+    import manifold3d  # noqa: F401
+    import pymeshlab  # noqa: F401
+    import trimesh  # noqa: F401
+    import trimesh.exchange.load  # noqa: F401
+
+
+def normalize_asset(ref: AssetRef, config: NormalizeConfig) -> tuple[dict, CleanMesh | None]:
+    """The asset's record (see ``pipeline.format.ASSETS_SCHEMA``) and its clean mesh when ok."""
+    record = {"asset_id": ref.asset_id, "source": ref.source, "path": ref.path, "license": ref.license,
+              "uid": ref.uid, "input_index": ref.index}
+    start = time.perf_counter()
+    mesh = None
+    try:
+        if ref.error:
+            raise AssetError(ref.error)
+        info, mesh = run_guarded(_normalize_work, ref.path, config, limits=config.limits())
+        record.update(info)
+        rule = filter_rule(info, config)
+        record["status"], record["reason"] = ("filtered", rule) if rule else ("ok", "")
+        if rule:
+            mesh = None
+    except AssetError as err:
+        record["status"], record["reason"] = "failed", str(err)
+        mesh = None
+    record["seconds"] = round(time.perf_counter() - start, 4)
+    return record, mesh
+
+
+def filter_rule(info: dict, config: NormalizeConfig) -> str:
+    """The curation rule the cleaned asset breaks, as 'rule: detail', or '' when it passes."""
+    n = info["n_faces"]
+    if n > config.max_faces:
+        return f"max_faces: {n} faces after cleaning > {config.max_faces} (--max-faces)"
+    if n < config.min_faces:
+        return f"min_faces: {n} faces after cleaning < {config.min_faces} (--min-faces)"
+    comps = info.get("n_components")
+    if config.max_components is not None and comps is not None and comps > config.max_components:
+        return f"max_components: {comps} connected components > {config.max_components} (--max-components)"
+    return ""
+
+
+def _normalize_work(path: str, config: NormalizeConfig) -> tuple[dict, CleanMesh]:
+    with open(path, "rb") as fh:
+        digest = hashlib.sha256(fh.read()).hexdigest()
+    raw = load_asset(path, max_bytes=config.max_bytes)
+    info = {"format": raw.format, "source_sha256": digest, "n_geometries": raw.n_geometries,
+            "n_instances": raw.n_instances, "skipped_primitives": json.dumps(raw.skipped_primitives, sort_keys=True)}
+    info["source_bytes"] = _size(path)
+    if len(raw.faces) > 4 * config.max_faces:  # far over the limit: skip the expensive steps
+        info.update(raw_vertices=len(raw.vertices), raw_faces=len(raw.faces), n_faces=len(raw.faces),
+                    n_vertices=len(raw.vertices))
+        return info, None
+    mesh = clean_and_normalize(raw.vertices, raw.faces)
+    info.update(mesh.stats)
+    if filter_rule(info, config).startswith("max_faces"):
+        return info, None
+    info.update(topology_stats(mesh.vertices, mesh.faces))
+    info["surface_area"] = float(face_areas(mesh.vertices, mesh.faces).sum())
+    info["center"] = [float(c) for c in mesh.center]
+    info["scale"] = mesh.scale
+    info["geometry_hash"] = geometry_hash(mesh.vertices, mesh.faces)
+    return info, mesh
+
+
+def _size(path: str) -> int:
+    import os
+
+    return os.path.getsize(path)
+
+
+def mark_duplicates(records: list[dict]) -> None:
+    """In input order, an ok record whose id or geometry repeats an earlier one becomes 'duplicate'."""
+    first_id: dict[str, dict] = {}
+    first_geom: dict[str, dict] = {}
+    for rec in sorted(records, key=lambda r: r["input_index"]):
+        earlier = first_id.get(rec["asset_id"])
+        if earlier is not None:
+            _set_duplicate(rec, earlier, "same asset id (identical bytes or repeated uid)")
+            continue
+        first_id[rec["asset_id"]] = rec
+        g = rec.get("geometry_hash")
+        if rec["status"] != "ok" or not g:
+            continue
+        if g in first_geom:
+            _set_duplicate(rec, first_geom[g], "cleaned geometry identical")
+        else:
+            first_geom[g] = rec
+
+
+def _set_duplicate(rec: dict, first: dict, why: str) -> None:
+    rec["status"] = "duplicate"
+    rec["duplicate_of"] = first["asset_id"]
+    rec["reason"] = f"{why} to {first['asset_id']} ({first['source']})"
+
+
+def mesh_arrays(mesh: CleanMesh) -> dict[str, np.ndarray]:
+    return {"vertices": mesh.vertices, "faces": mesh.faces}
