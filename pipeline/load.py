@@ -1,6 +1,7 @@
 """Load one asset file into a flat triangle soup in world space.
 
-GLB, glTF, OBJ, PLY, STL and OFF go through trimesh with materials skipped. A scene is flattened:
+GLB, glTF, PLY and STL go through trimesh with materials skipped; OBJ and OFF through the tolerant
+readers of ``pipeline.readers`` (a bad face index loses that face, not the file). A scene is flattened:
 every geometry node's world transform is applied, every instance (shared meshes and
 ``EXT_mesh_gpu_instancing``) is included, point and line primitives are skipped and counted, polygons
 arrive triangulated. A glTF reference that leaves the asset's own folder is refused before anything
@@ -20,10 +21,12 @@ from urllib.parse import unquote, urlparse
 import numpy as np
 
 from pipeline.errors import AssetError
+from pipeline.readers import read_obj, read_off
 
 SUPPORTED_FORMATS = ("glb", "gltf", "obj", "ply", "stl", "off")
 MESH_EXTENSIONS = tuple("." + f for f in SUPPORTED_FORMATS)
 
+_TEXT_READERS = {"obj": read_obj, "off": read_off}
 _GLB_HEADER = struct.Struct("<4sII")
 _GLB_CHUNK = struct.Struct("<II")
 _CHUNK_JSON, _CHUNK_BIN = 0x4E4F534A, 0x004E4942
@@ -269,12 +272,22 @@ def load_asset(path: str, *, max_bytes: int) -> RawMesh:
     with open(path, "rb") as fh:
         data = fh.read()
     fmt = detect_format(path, data[:4096], size)
+    if fmt in _TEXT_READERS:
+        return _read_text_mesh(data, fmt)
     header, buffers = None, []
     if fmt in ("glb", "gltf"):
         header, buffers = _gltf_header_and_buffers(path, data, fmt)
     scene = _trimesh_scene(path, data, fmt)
     instances = gpu_instances(header, buffers) if header else {}
     return _flatten(scene, fmt, instances, _gltf_node_names(header) if instances else {})
+
+
+def _read_text_mesh(data: bytes, fmt: str) -> RawMesh:
+    vertices, faces, skipped = _TEXT_READERS[fmt](data)
+    if len(faces) == 0:
+        what = f"{len(vertices)} vertices: a point cloud" if len(vertices) else "no vertices either"
+        raise AssetError(f"no triangle faces ({what})")
+    return RawMesh(vertices=vertices, faces=faces, format=fmt, n_geometries=1, n_instances=1, skipped_primitives=skipped)
 
 
 def _gltf_header_and_buffers(path: str, data: bytes, fmt: str) -> tuple[dict, list[bytes]]:

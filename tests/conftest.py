@@ -1,0 +1,43 @@
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+SAMPLE_CORPUS = REPO / "manifests" / "sample_corpus"
+SAMPLE_MANIFEST = REPO / "manifests" / "sample_corpus.jsonl"
+SHARED_CORPUS = Path(os.environ.get("LATO_SHARED_CORPUS", REPO.parent / "shared" / "corpus"))
+
+
+@pytest.fixture(scope="session")
+def corpus() -> Path:
+    """The shared corpus of real meshes (CI lays ../shared beside the clone)."""
+    if not SHARED_CORPUS.is_dir():
+        pytest.fail(f"shared corpus not found at {SHARED_CORPUS}; set LATO_SHARED_CORPUS")
+    return SHARED_CORPUS
+
+
+def write_obj(path, vertices, faces):
+    with open(path, "w") as fh:
+        for v in vertices:
+            fh.write("v " + " ".join(repr(float(x)) for x in v) + "\n")
+        for f in faces:
+            fh.write("f " + " ".join(str(int(i) + 1) for i in f) + "\n")
+    return str(path)
+
+
+def write_off(path, vertices, faces):
+    with open(path, "w") as fh:
+        fh.write(f"OFF\n{len(vertices)} {len(faces)} 0\n")
+        for v in vertices:
+            fh.write(" ".join(repr(float(x)) for x in v) + "\n")
+        for f in faces:
+            fh.write("3 " + " ".join(str(int(i)) for i in f) + "\n")
+    return str(path)
+
+
+def tetrahedron():
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], dtype=np.float64)
+    f = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
+    return v, f
