@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml
 
 ## run the main job on the bundled sample corpus
 shards: $(STAMP)
-	$(BIN)/lato normalize manifests/sample_corpus.jsonl --out $(OUT) --max-failed 3
+	$(BIN)/lato shards manifests/sample_corpus.jsonl --out $(OUT) --max-failed 3
 
 ## the test suite (slow tests excluded; see README)
 test: $(STAMP)

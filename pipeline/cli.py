@@ -29,12 +29,54 @@ def normalize_config(args):
                            isolate=not args.no_isolate)
 
 
-def cmd_normalize(args) -> int:
-    from pipeline.runner import run_normalize
+def _add_run_options(p: argparse.ArgumentParser, default_workers: int | None) -> None:
+    g = p.add_argument_group("execution")
+    wdefault = "one per core (a Dask LocalCluster)" if default_workers is None else "0: in this process"
+    g.add_argument("--workers", type=int, default=default_workers,
+                   help=f"Dask worker processes on a LocalCluster; 0 runs in this process (default: {wdefault})")
+    g.add_argument("--scheduler", metavar="tcp://HOST:PORT", default=None,
+                   help="run on an existing cluster started with `dask scheduler` / `dask worker` (output folder must be shared)")
+    g.add_argument("--retry-failed", action="store_true", help="process assets that failed in an earlier run again")
+    g.add_argument("--shard-bytes", type=int, default=256 << 20, help="target bytes per output file (default 256 MiB)")
+    g.add_argument("--quiet", action="store_true", help="no progress bar")
 
-    summary = run_normalize(args.inputs, args.out, normalize_config(args))
+
+def _run(args, sample) -> int:
+    from pipeline.executors import make_executor
+    from pipeline.runner import RunConfig, run
+
+    config = RunConfig(normalize=normalize_config(args), sample=sample, shard_bytes=args.shard_bytes)
+    executor = make_executor(args.workers, args.scheduler)
+    try:
+        if executor.dashboard:
+            print(f"dask dashboard: {executor.dashboard}", flush=True)
+        summary = run(args.inputs, args.out, config, executor, retry_failed=args.retry_failed, progress=not args.quiet)
+    finally:
+        executor.close()
     print(summary.text())
     return _exit_code(summary.counts.get("failed", 0), args.max_failed)
+
+
+def cmd_normalize(args) -> int:
+    return _run(args, None)
+
+
+def cmd_shards(args) -> int:
+    from pipeline.process import SampleConfig
+
+    sample = SampleConfig(n_points=args.points, seed=args.seed, base_resolution=args.resolution, levels=args.levels,
+                          edge_fraction=args.edge_fraction, edge_voxels=args.edge_voxels)
+    return _run(args, sample)
+
+
+def cmd_verify(args) -> int:
+    from pipeline.verify import verify
+
+    problems = verify(args.dir)
+    for p in problems:
+        print(p)
+    print("ok: every file matches the manifest" if not problems else f"{len(problems)} problem(s)")
+    return 1 if problems else 0
 
 
 def _exit_code(n_failed: int, max_failed: int) -> int:
@@ -61,7 +103,30 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("inputs", nargs="+", metavar="INPUT", help="mesh files, folders (recursive) or manifests (.jsonl/.csv/.parquet with a 'path' column)")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
     _add_normalize_options(p)
+    _add_run_options(p, default_workers=0)
     p.set_defaults(func=cmd_normalize)
+
+    p = sub.add_parser("shards", help="normalize, sample VDFs, build labels and write Parquet shards (on Dask)",
+                       description="The whole data job: normalize -> VDF samples -> octree and edge labels -> "
+                                   "DIR/shards/*.parquet, DIR/meshes/, DIR/assets.parquet and DIR/manifest.json. "
+                                   "Resumable: run the same command again after an interruption.")
+    p.add_argument("inputs", nargs="+", metavar="INPUT", help="mesh files, folders (recursive) or manifests")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    g = p.add_argument_group("samples and labels")
+    g.add_argument("--points", type=int, default=819_200, help="VDF points per asset, K (default 819,200)")
+    g.add_argument("--seed", type=int, default=0, help="sampling seed (default 0)")
+    g.add_argument("--resolution", type=int, default=128, help="base voxel resolution R (default 128)")
+    g.add_argument("--levels", type=int, default=3, help="octree levels L; finest grid R*2^L (default 3)")
+    g.add_argument("--edge-fraction", type=float, default=0.0, help="fraction of points sampled on edges (default 0; LATO's edge mode uses 0.2)")
+    g.add_argument("--edge-voxels", action="store_true", help="also store the explicit edge-voxel labels per level")
+    _add_normalize_options(p)
+    _add_run_options(p, default_workers=None)
+    p.set_defaults(func=cmd_shards)
+
+    p = sub.add_parser("verify", help="check every file against the manifest",
+                       description="Check every shard and mesh file against DIR/manifest.json (sha256, rows, row groups, schema); exit 1 naming any bad file.")
+    p.add_argument("dir", metavar="DIR")
+    p.set_defaults(func=cmd_verify)
 
     p = sub.add_parser("show", help="write one asset's arrays to an .npz file",
                        description="Write the arrays of ASSET_ID in DIR (vertices, faces, and what later stages stored) to an .npz.")

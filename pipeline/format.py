@@ -66,6 +66,14 @@ _ASSET_FIELDS = [
     ("geometry_hash", pa.string(), "sha256 of the cleaned geometry, independent of vertex/face order"),
     ("mesh_file", pa.string(), "file under meshes/ that holds the cleaned mesh ('' unless ok)"),
     ("seconds", pa.float64(), "wall time spent on this asset by the normalize stage"),
+    ("n_points", pa.int64(), "sample stage: K (null in a normalize-only run)"),
+    ("n_active_voxels", pa.int64(), "sample stage: active voxels at R"),
+    ("n_vertex_voxels", pa.int64(), "sample stage: merged vertices (finest voxels)"),
+    ("n_label_edges", pa.int64(), "sample stage: edges between merged vertices"),
+    ("n_vertex_collisions", pa.int64(), "sample stage: vertices merged because they share a finest voxel"),
+    ("row_bytes", pa.int64(), "sample stage: uncompressed bytes of the shard row"),
+    ("shard_file", pa.string(), "sample stage: file under shards/ that holds the row ('' unless ok)"),
+    ("sample_seconds", pa.float64(), "sample stage: wall time spent on this asset"),
 ]
 
 ASSETS_SCHEMA = pa.schema([pa.field(n, t) for n, t, _ in _ASSET_FIELDS], metadata={"schema_version": str(SCHEMA_VERSION)})
@@ -84,6 +92,46 @@ _MESH_FIELDS = [
 ]
 
 MESHES_SCHEMA = pa.schema([pa.field(n, t) for n, t, _ in _MESH_FIELDS], metadata={"schema_version": str(SCHEMA_VERSION)})
+
+# ---------------------------------------------------------------------------------------------
+# shards/*.parquet: one row per ok asset: its mesh, its quantized VDF samples, its labels.
+# Features are not stored: ``pipeline.process.decode_row`` recomputes them exactly from these.
+
+_SHARD_FIELDS = _MESH_FIELDS + [
+    ("n_points", pa.int64(), "K = n_surface_points + n_edge_points"),
+    ("n_surface_points", pa.int64(), "K_s, points drawn uniformly by area"),
+    ("n_edge_points", pa.int64(), "K_e, points drawn on edges by length (edge-focused mode; 0 when off)"),
+    ("seed", pa.int64(), "sampling seed; the RNG is PCG64 seeded by sha256(f'{asset_id}:{seed}')"),
+    ("base_resolution", pa.int32(), "R, the active-voxel grid (voxel i covers [-0.5 + i/R, -0.5 + (i+1)/R))"),
+    ("levels", pa.int32(), "L; the finest vertex grid is R * 2^L"),
+    ("sample_counts", pa.binary(), "blob (M,) <u4: surface points per face; point order is face-major"),
+    ("sample_bary", pa.binary(), "blob (K_s * 5,) u1: per point 40-bit LE word qu | qv << 20; u = (qu + 0.5) / 2^20, v likewise, w = 1 - u - v; p = w*a + u*b + v*c (float64, then float32)"),
+    ("edge_sample_counts", pa.binary(), "blob (E_mesh,) <u4: edge points per unique mesh edge (sorted (i<j) pairs); empty when off"),
+    ("edge_sample_t", pa.binary(), "blob (K_e * 3,) u1: 24-bit LE q; t = (q + 0.5) / 2^24; p = (1-t)*a + t*b"),
+    ("n_active_voxels", pa.int64(), "A"),
+    ("active_voxels", pa.binary(), "blob (A, 3) <u2: voxels at R met by the surface (exact triangle-box test) or by a sample point dilated by 1/(4R-1); lexicographic"),
+    ("n_vertex_voxels", pa.int64(), "n_L, merged vertices"),
+    ("vertex_voxels", pa.binary(), "blob (n_L, 3) <u2: finest-level vertex voxels q = clip(floor((v + 0.5) R 2^L), 0, R 2^L - 1), unique, lexicographic; level l = unique(q >> (L - l)) is derived on read"),
+    ("n_edges", pa.int64(), "E"),
+    ("edges", pa.binary(), "blob (E, 2) <i4: unique undirected edges (i < j, lexicographic) indexing vertex_voxels; self-loops dropped"),
+    ("n_vertex_collisions", pa.int64(), "vertices merged because they share a finest voxel (N - n_L)"),
+    ("edge_voxels", pa.list_(pa.binary()), "null unless --edge-voxels; L+1 blobs (n_l, 3) <u2: voxels the mesh edges pass through at level l (3D DDA)"),
+]
+
+SHARD_SCHEMA = pa.schema([pa.field(n, t) for n, t, _ in _SHARD_FIELDS], metadata={"schema_version": str(SCHEMA_VERSION)})
+SHARD_ROW_GROUP = 4  # assets per row group
+
+
+def row_nbytes(row: dict) -> int:
+    """Uncompressed payload of a row (what shard packing counts against --shard-bytes)."""
+    total = 0
+    for value in row.values():
+        if isinstance(value, (bytes, bytearray)):
+            total += len(value)
+        elif isinstance(value, list) and value and isinstance(value[0], (bytes, bytearray)):
+            total += sum(len(v) for v in value)
+    return total
+
 
 # ---------------------------------------------------------------------------------------------
 # blobs
@@ -149,7 +197,7 @@ def check_schema(actual: pa.Schema, expected: pa.Schema, where: str) -> None:
 def format_doc() -> str:
     """Markdown tables of every column (kept in the README)."""
     out = []
-    for title, fields in (("assets.parquet", _ASSET_FIELDS), ("meshes/*.parquet", _MESH_FIELDS)):
+    for title, fields in (("assets.parquet", _ASSET_FIELDS), ("meshes/*.parquet", _MESH_FIELDS), ("shards/*.parquet", _SHARD_FIELDS)):
         out.append(f"#### `{title}`\n\n| column | type | meaning |\n|---|---|---|")
         out.extend(f"| `{n}` | {t} | {d} |" for n, t, d in fields)
         out.append("")

@@ -24,7 +24,7 @@ _HASH_CHUNK = 1 << 20
 class AssetRef:
     """One input asset. ``index`` is its position in the input order (it decides who is 'first')."""
 
-    index: int
+    input_index: int
     asset_id: str
     path: str
     source: str
@@ -119,7 +119,7 @@ def _to_ref(index: int, row: dict) -> AssetRef:
         except OSError as err:
             error = f"cannot read file: {err.strerror or err}"
     asset_id = uid or digest or "missing-" + hashlib.sha256(path.encode()).hexdigest()[:24]
-    return AssetRef(index=index, asset_id=asset_id, path=path, source=source, license=row.get("license", ""), uid=uid, error=error)
+    return AssetRef(input_index=index, asset_id=asset_id, path=path, source=source, license=row.get("license", ""), uid=uid, error=error)
 
 
 def file_digest(path: str) -> str:

@@ -53,7 +53,7 @@ def preload() -> None:
 def normalize_asset(ref: AssetRef, config: NormalizeConfig) -> tuple[dict, CleanMesh | None]:
     """The asset's record (see ``pipeline.format.ASSETS_SCHEMA``) and its clean mesh when ok."""
     record = {"asset_id": ref.asset_id, "source": ref.source, "path": ref.path, "license": ref.license,
-              "uid": ref.uid, "input_index": ref.index}
+              "uid": ref.uid, "input_index": ref.input_index}
     start = time.perf_counter()
     mesh = None
     try:
