@@ -93,6 +93,16 @@ def cmd_show(args) -> int:
     return 0
 
 
+def cmd_oracle(args) -> int:
+    from pipeline.oracle import format_table, run_oracle
+
+    results, summary = run_oracle(args.dir, args.json, n_points=args.points)
+    print(format_table(results, summary))
+    if args.json:
+        print(f"wrote {args.json}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="lato", description="LATO-style mesh dataset pipeline.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -127,6 +137,15 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Check every shard and mesh file against DIR/manifest.json (sha256, rows, row groups, schema); exit 1 naming any bad file.")
     p.add_argument("dir", metavar="DIR")
     p.set_defaults(func=cmd_verify)
+
+    p = sub.add_parser("oracle", help="rebuild meshes from labels alone and measure them (the representation's ceiling)",
+                       description="Rebuild every asset from its labels (finest vertex voxels -> positions, faces = "
+                                   "3-cycles of the edge graph) and report face recall/precision, vertex-collision rate, "
+                                   "Chamfer L1/L2, Hausdorff and normal consistency against the clean mesh.")
+    p.add_argument("dir", metavar="DIR")
+    p.add_argument("--json", metavar="PATH", default=None, help="write one JSON object per asset (JSON lines)")
+    p.add_argument("--points", type=int, default=100_000, help="surface points per side for the distances (default 100k)")
+    p.set_defaults(func=cmd_oracle)
 
     p = sub.add_parser("show", help="write one asset's arrays to an .npz file",
                        description="Write the arrays of ASSET_ID in DIR (vertices, faces, and what later stages stored) to an .npz.")

@@ -175,6 +175,7 @@ def run(inputs: list[str], out_dir: str, config: RunConfig, executor=None, *, re
     norm_stage = StageDir(out_dir, "normalize", config.normalize_key(), fmt.MESHES_SCHEMA)
 
     todo = [r for r in distinct if _needs_run(norm_stage, r.asset_id, retry_failed)]
+    ran = {"normalize tasks run": len(todo)}
     for ref, result in _tasks(executor, normalize_task, todo, norm_stage, config.normalize,
                               key=lambda r: r.asset_id, desc="normalize", progress=progress):
         if isinstance(result, TaskDied):
@@ -187,12 +188,11 @@ def run(inputs: list[str], out_dir: str, config: RunConfig, executor=None, *, re
     files = {"meshes": _pack(executor, ok, norm_stage, out_dir, dataset.MESHES_DIR, "meshes",
                              lambda r: 12 * (r["n_vertices"] + r["n_faces"]), config.shard_bytes,
                              dataset.MESH_ROW_GROUP, progress)}
-    for f in files["meshes"]:
-        for a in f.pop("_asset_ids"):
-            next(r for r in ok if r["asset_id"] == a)["mesh_file"] = f["path"]
+    _assign(ok, files["meshes"], "mesh_file")
 
     if config.sample is not None:
-        files["shards"] = _run_sample(executor, records, norm_stage, out_dir, config, retry_failed, progress)
+        files["shards"], ran["sample tasks run"] = _run_sample(executor, records, norm_stage, out_dir, config,
+                                                               retry_failed, progress)
 
     _write_assets(out_dir, records)
     manifest = _manifest(records, files, config)
@@ -200,6 +200,7 @@ def run(inputs: list[str], out_dir: str, config: RunConfig, executor=None, *, re
     _remove_unlisted(out_dir, files)
     wall = time.perf_counter() - started
     summary = _summary(records, out_dir, files, wall, executor)
+    summary.timing.update(ran)
     _write_json_atomic(os.path.join(out_dir, RUN_INFO_FILE), {"summary": summary.timing, "dashboard": executor.dashboard})
     return summary
 
@@ -210,7 +211,7 @@ def _needs_run(stage: StageDir, asset_id: str, retry_failed: bool) -> bool:
     return retry_failed and stage.read_record(asset_id).get("status") == "failed"
 
 
-def _run_sample(executor, records, norm_stage, out_dir, config: RunConfig, retry_failed, progress) -> list[dict]:
+def _run_sample(executor, records, norm_stage, out_dir, config: RunConfig, retry_failed, progress) -> tuple[list[dict], int]:
     stage = StageDir(out_dir, "sample", config.sample_key(), fmt.SHARD_SCHEMA)
     ok = [r for r in records if r["status"] == "ok"]
     todo = [r["asset_id"] for r in ok if _needs_run(stage, r["asset_id"], retry_failed)]
@@ -226,10 +227,16 @@ def _run_sample(executor, records, norm_stage, out_dir, config: RunConfig, retry
     sampled = [r for r in ok if r["status"] == "ok"]
     shards = _pack(executor, sampled, stage, out_dir, SHARDS_DIR, "shard", lambda r: r["row_bytes"],
                    config.shard_bytes, fmt.SHARD_ROW_GROUP, progress)
-    for f in shards:
+    _assign(sampled, shards, "shard_file")
+    return shards, len(todo)
+
+
+def _assign(records: list[dict], files: list[dict], column: str) -> None:
+    """Record in each asset's row which packed file holds it."""
+    by_id = {r["asset_id"]: r for r in records}
+    for f in files:
         for a in f.pop("_asset_ids"):
-            next(r for r in sampled if r["asset_id"] == a)["shard_file"] = f["path"]
-    return shards
+            by_id[a][column] = f["path"]
 
 
 def _tasks(executor, fn, items, *args, key, desc: str, progress: bool):

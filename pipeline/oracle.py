@@ -1,0 +1,80 @@
+"""``lato oracle``: rebuild every mesh from its labels alone and measure it against the clean mesh.
+
+The rebuild is what a perfect decoder would output: merged vertices at their finest-voxel centres,
+faces = the 3-cycles of the label edge graph (the paper's assumption). The figures are the ceiling
+of any model trained on these labels.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+
+import numpy as np
+import pyarrow.parquet as pq
+
+from pipeline import dataset
+from pipeline import format as fmt
+from pipeline.labels import vertex_octree
+from pipeline.metrics import face_keys, mesh_distance_metrics
+from pipeline.reconstruct import mesh_from_labels
+
+METRIC_KEYS = ("face_recall", "face_precision", "collision_rate", "cd_l1", "cd_l2", "hd", "nc")
+
+
+def face_recall_precision(rebuilt: np.ndarray, clean_mapped: np.ndarray) -> tuple[float, float]:
+    """Per-face recall over the clean mesh's M faces (mapped to merged vertices: a face collapsed by
+    a vertex collision is lost) and precision over the rebuilt triangles (an extra 3-cycle is wrong)."""
+    k_rebuilt, k_clean = face_keys(rebuilt, clean_mapped)
+    recall = float(np.isin(k_clean, k_rebuilt).mean()) if len(k_clean) else 1.0
+    precision = float(np.isin(k_rebuilt, k_clean).mean()) if len(k_rebuilt) else float(len(k_clean) == 0)
+    return recall, precision
+
+
+def oracle_row(row: dict, n_points: int = 100_000, seed: int = 0) -> dict:
+    """Metrics of one shard row's label reconstruction against its clean mesh."""
+    vertices, faces = fmt.decode_mesh_row(row)
+    levels, base = int(row["levels"]), int(row["base_resolution"])
+    finest = fmt.from_blob(row["vertex_voxels"], "<u2", 3).astype(np.int64)
+    edges = fmt.from_blob(row["edges"], "<i4", 2)
+    rec_v, rec_f = mesh_from_labels(finest, edges, base << levels)
+    vertex_map = vertex_octree(vertices, base, levels).vertex_map
+    out = {"asset_id": row["asset_id"], "n_vertices": int(row["n_vertices"]), "n_faces": int(row["n_faces"]),
+           "n_rebuilt_vertices": len(rec_v), "n_rebuilt_faces": len(rec_f),
+           "collision_rate": int(row["n_vertex_collisions"]) / max(int(row["n_vertices"]), 1)}
+    out["face_recall"], out["face_precision"] = face_recall_precision(rec_f, vertex_map[faces])
+    try:
+        out.update(mesh_distance_metrics(rec_v, rec_f, vertices, faces, n_points=n_points, seed=seed))
+    except ValueError as err:  # no triangle survived the rebuild
+        out.update({k: math.nan for k in ("cd_l1", "cd_l2", "hd", "nc")}, note=str(err))
+    return out
+
+
+def run_oracle(out_dir: str, json_path: str | None = None, n_points: int = 100_000) -> tuple[list[dict], dict]:
+    """Per-asset metrics for every sampled asset, and their means; optionally one JSON line each."""
+    records = [r for r in dataset.read_assets(out_dir) if r["status"] == "ok" and r.get("shard_file")]
+    if not records:
+        raise ValueError(f"{out_dir} has no shard rows: run `lato shards` first")
+    results = []
+    for shard in sorted({r["shard_file"] for r in records}):
+        table = pq.read_table(os.path.join(out_dir, shard))
+        fmt.check_schema(table.schema, fmt.SHARD_SCHEMA, shard)
+        for row in table.to_pylist():
+            results.append(oracle_row(row, n_points=n_points))
+    if json_path:
+        with open(json_path, "w") as fh:
+            for r in results:
+                fh.write(json.dumps(r, sort_keys=True) + "\n")
+    summary = {k: float(np.nanmean([r[k] for r in results])) for k in METRIC_KEYS}
+    summary["assets"] = len(results)
+    return results, summary
+
+
+def format_table(results: list[dict], summary: dict) -> str:
+    head = f"{'asset_id':34s} {'faces':>7s} " + " ".join(f"{k:>14s}" for k in METRIC_KEYS)
+    lines = [head]
+    for r in results:
+        lines.append(f"{r['asset_id'][:34]:34s} {r['n_faces']:7d} " + " ".join(f"{r[k]:14.6f}" for k in METRIC_KEYS))
+    lines.append(f"{'mean of ' + str(summary['assets']) + ' assets':34s} {'':7s} " + " ".join(f"{summary[k]:14.6f}" for k in METRIC_KEYS))
+    return "\n".join(lines)

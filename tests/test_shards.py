@@ -1,0 +1,143 @@
+"""lato shards in process: the stored rows decode to exactly what process_asset computes; files
+are listed with checksums, verified, packed by size, resumable, and only new assets are processed."""
+
+import json
+import os
+import shutil
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from conftest import SAMPLE_CORPUS, SAMPLE_MANIFEST
+from pipeline.cli import main
+from pipeline.process import process_asset
+
+K = 20_000
+SOME = ["glb/trimesh_nested.glb", "glb/bevy_Fox.glb", "obj/trimesh_chair_model24765.obj", "ply/pcu_bunny_duplicates.ply",
+        "stl/trimesh_soup.stl", "off/trimesh_1002_tray_bottom.off", "broken/broken_validator_empty_file.glb"]
+
+
+def shards(inputs, out, *extra):
+    return main(["shards", *map(str, inputs), "--out", str(out), "--points", str(K), "--workers", "0", "--quiet",
+                 "--max-failed", "-1", *extra])
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    out = tmp_path_factory.mktemp("shards") / "out"
+    assert shards([SAMPLE_CORPUS / p for p in SOME], out, "--edge-voxels", "--shard-bytes", str(300_000)) == 0
+    return out
+
+
+def _assets(out):
+    return pq.read_table(out / "assets.parquet").to_pylist()
+
+
+def test_rows_decode_to_exactly_what_process_asset_computes(built, tmp_path):
+    rows = [r for r in _assets(built) if r["status"] == "ok"]
+    assert len(rows) == 6
+    for rec in rows:
+        npz = tmp_path / f"{rec['asset_id']}.npz"
+        assert main(["show", str(built), rec["asset_id"], "--npz", str(npz)]) == 0
+        stored = dict(np.load(npz))
+        fresh = process_asset((stored["vertices"], stored["faces"]), n_points=K, asset_id=rec["asset_id"], edge_voxels=True)
+        assert stored.keys() == fresh.keys()
+        for key in fresh:
+            np.testing.assert_array_equal(stored[key], fresh[key], err_msg=key)
+        assert stored["features"].shape == (K, 15) and stored["features"].dtype == np.float32
+        assert stored["edges"].max() < len(stored["vertex_voxels_3"])
+        assert rec["n_points"] == K and rec["n_vertex_voxels"] == len(stored["vertex_voxels_3"])
+
+
+def test_show_matches_a_path_source_of_process_asset(built, tmp_path):
+    rec = next(r for r in _assets(built) if r["path"].endswith("pcu_bunny_duplicates.ply"))
+    npz = tmp_path / "b.npz"
+    main(["show", str(built), rec["asset_id"], "--npz", str(npz)])
+    stored = np.load(npz)
+    fresh = process_asset(rec["path"], n_points=K)
+    np.testing.assert_array_equal(stored["features"], fresh["features"])
+    np.testing.assert_array_equal(stored["active_voxels"], fresh["active_voxels"])
+
+
+def test_manifest_lists_every_file_with_checksums(built):
+    manifest = json.loads((built / "manifest.json").read_text())
+    shard_files = manifest["files"]["shards"]
+    assert len(shard_files) > 1, "the small --shard-bytes must split the shards"
+    assert sum(f["rows"] for f in shard_files) == manifest["totals"]["shard_rows"] == 6
+    assert sorted(os.listdir(built / "shards")) == sorted(os.path.basename(f["path"]) for f in shard_files)
+    for f in shard_files:
+        meta = pq.ParquetFile(built / f["path"]).metadata
+        assert meta.num_rows == f["rows"] and meta.num_row_groups == f["row_groups"]
+    assert manifest["totals"]["failed"] == 1 and manifest["schema_version"] == 1
+    assert manifest["config"]["sample"]["n_points"] == K and len(manifest["config_hash"]) == 16
+    assert main(["verify", str(built)]) == 0
+
+
+def test_verify_names_a_corrupted_or_missing_file(built, tmp_path, capsys):
+    copy = tmp_path / "copy"
+    shutil.copytree(built, copy)
+    manifest = json.loads((copy / "manifest.json").read_text())
+    first, second = manifest["files"]["shards"][:2]
+    with open(copy / first["path"], "r+b") as fh:
+        fh.seek(1000)
+        byte = fh.read(1)
+        fh.seek(1000)
+        fh.write(bytes([byte[0] ^ 0xFF]))
+    os.remove(copy / second["path"])
+    assert main(["verify", str(copy)]) == 1
+    out = capsys.readouterr().out
+    assert f"{first['path']}: sha256 differs" in out and f"{second['path']}: missing" in out
+
+
+def test_oracle_reports_every_asset(built, tmp_path):
+    path = tmp_path / "oracle.jsonl"
+    assert main(["oracle", str(built), "--json", str(path), "--points", "20000"]) == 0
+    lines = [json.loads(line) for line in path.read_text().splitlines()]
+    assert len(lines) == 6
+    for r in lines:
+        for key in ("asset_id", "face_recall", "face_precision", "collision_rate", "cd_l1", "cd_l2", "hd", "nc"):
+            assert key in r
+        assert 0.8 <= r["face_recall"] <= 1 and 0 <= r["face_precision"] <= 1 and 0 < r["nc"] <= 1
+        assert r["cd_l1"] < 0.02 and r["hd"] < 0.1  # the finest voxel is 1/1024
+
+
+def test_same_inputs_give_identical_files_and_rerun_does_nothing(built, tmp_path):
+    out = tmp_path / "again"
+    assert shards([SAMPLE_CORPUS / p for p in SOME], out, "--edge-voxels", "--shard-bytes", str(300_000)) == 0
+    for name in ["manifest.json"] + [f"shards/{n}" for n in os.listdir(built / "shards")]:
+        assert (out / name).read_bytes() == (built / name).read_bytes(), name
+    assert shards([SAMPLE_CORPUS / p for p in SOME], out, "--edge-voxels", "--shard-bytes", str(300_000)) == 0
+    run = json.loads((out / "run.json").read_text())["summary"]
+    assert run["normalize tasks run"] == 0 and run["sample tasks run"] == 0
+
+
+def test_adding_assets_processes_only_the_new_ones(tmp_path):
+    out = tmp_path / "grow"
+    first = [SAMPLE_CORPUS / p for p in SOME[:3]]
+    assert shards(first, out) == 0
+    assert shards(first + [SAMPLE_CORPUS / p for p in SOME[3:5]], out) == 0
+    run = json.loads((out / "run.json").read_text())["summary"]
+    assert run["normalize tasks run"] == 2 and run["sample tasks run"] == 2
+    assert len([r for r in _assets(out) if r["status"] == "ok"]) == 5
+    assert main(["verify", str(out)]) == 0
+
+
+def test_a_new_sample_config_reuses_normalized_meshes(tmp_path):
+    out = tmp_path / "resample"
+    inputs = [SAMPLE_CORPUS / p for p in SOME[:2]]
+    assert shards(inputs, out) == 0
+    assert main(["shards", *map(str, inputs), "--out", str(out), "--points", "5000", "--workers", "0", "--quiet"]) == 0
+    run = json.loads((out / "run.json").read_text())["summary"]
+    assert run["normalize tasks run"] == 0 and run["sample tasks run"] == 2
+    assert {r["n_points"] for r in _assets(out) if r["status"] == "ok"} == {5000}
+
+
+def test_bundled_corpus_storage_is_compact(tmp_path):
+    # the full default K on the whole bundled corpus: at most 6 stored bytes per point
+    out = tmp_path / "full"
+    assert main(["shards", str(SAMPLE_MANIFEST), "--out", str(out), "--workers", "0", "--quiet", "--max-failed", "3"]) == 0
+    manifest = json.loads((out / "manifest.json").read_text())
+    t = manifest["totals"]
+    assert t["points"] == 14 * 819_200
+    assert t["shard_bytes"] / t["points"] <= 6.0
