@@ -1,0 +1,129 @@
+"""Runs on Dask: identical output whatever the workers, resumable after kill -9, surviving worker death."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from conftest import SAMPLE_CORPUS, SAMPLE_MANIFEST
+from pipeline.cli import main
+
+K = "20000"
+SOME = ["glb/trimesh_nested.glb", "glb/trimesh_CesiumMilkTruck.glb", "obj/trimesh_chair_model24765.obj",
+        "ply/pcu_bunny_duplicates.ply", "stl/assimp_Spider_ascii.stl", "broken/broken_assimp_OutOfMemory.off"]
+LATO = [sys.executable, "-m", "pipeline.cli"]
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _args(out, *extra, inputs=None):
+    inputs = inputs or [str(SAMPLE_CORPUS / p) for p in SOME]
+    return ["shards", *inputs, "--out", str(out), "--points", K, "--quiet", "--max-failed", "-1",
+            "--shard-bytes", "200000", *extra]
+
+
+def _data_files(out: Path) -> dict[str, bytes]:
+    names = ["manifest.json"] + [f"shards/{n}" for n in sorted(os.listdir(out / "shards"))]
+    names += [f"meshes/{n}" for n in sorted(os.listdir(out / "meshes"))]
+    return {n: (out / n).read_bytes() for n in names}
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ref") / "out"
+    assert main(_args(out, "--workers", "0")) == 0
+    return _data_files(out)
+
+
+def test_local_cluster_output_is_identical_to_in_process(reference, tmp_path):
+    out = tmp_path / "dask2"
+    assert main(_args(out, "--workers", "2")) == 0
+    assert _data_files(out) == reference
+    assert main(["verify", str(out)]) == 0
+
+
+def _wait_for_records(out: Path, stage: str, n: int, proc, timeout=120):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        dirs = list((out / "_work").glob(f"{stage}-*/records")) if (out / "_work").exists() else []
+        if dirs and len(os.listdir(dirs[0])) >= n:
+            return
+        if proc.poll() is not None:
+            pytest.fail(f"the run ended before it could be interrupted (rc={proc.returncode})")
+        time.sleep(0.05)
+    pytest.fail("no progress")
+
+
+def test_driver_killed_mid_run_resumes_to_identical_output(reference, tmp_path):
+    out = tmp_path / "killed"
+    proc = subprocess.Popen(LATO + _args(out, "--workers", "0"), cwd=REPO, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    _wait_for_records(out, "sample", 2, proc)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert not (out / "manifest.json").exists()
+    assert main(_args(out, "--workers", "0")) == 0
+    run = json.loads((out / "run.json").read_text())["summary"]
+    assert run["normalize tasks run"] == 0 and run["sample tasks run"] <= 3  # committed work is not redone
+    assert _data_files(out) == reference
+
+
+def _start(cmd, **kw):
+    return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True, **kw)
+
+
+@pytest.mark.slow
+def test_real_cluster_survives_a_killed_worker_and_a_hanging_asset(tmp_path):
+    """`dask scheduler` + two `dask worker` processes on loopback; one worker is SIGKILLed mid-run."""
+    import distributed
+
+    bin_dir = Path(sys.executable).parent
+    sched_file = tmp_path / "scheduler.json"
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    procs = [_start([bin_dir / "dask", "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
+                     "--scheduler-file", str(sched_file)], env=env)]
+    try:
+        deadline = time.monotonic() + 60
+        while not sched_file.exists() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        address = json.loads(sched_file.read_text())["address"]
+        for _ in range(2):
+            procs.append(_start([bin_dir / "dask", "worker", address, "--nthreads", "1", "--no-dashboard",
+                                 "--memory-limit", "4GiB"], env=env))
+        client = distributed.Client(address, timeout=60)
+        client.wait_for_workers(2, timeout=60)
+
+        # a glTF whose buffer is a FIFO inside its own folder: reading it blocks forever
+        hang = tmp_path / "hang"
+        hang.mkdir()
+        os.mkfifo(hang / "buffer.bin")
+        (hang / "scene.gltf").write_text(json.dumps({
+            "asset": {"version": "2.0"}, "scenes": [{"nodes": [0]}], "nodes": [{"mesh": 0}],
+            "meshes": [{"primitives": [{"attributes": {"POSITION": 0}}]}],
+            "accessors": [{"bufferView": 0, "componentType": 5126, "count": 3, "type": "VEC3"}],
+            "bufferViews": [{"buffer": 0, "byteLength": 36}], "buffers": [{"uri": "buffer.bin", "byteLength": 36}]}))
+        inputs = [str(SAMPLE_MANIFEST), str(hang / "scene.gltf")]
+
+        ref = tmp_path / "ref"
+        assert main(_args(ref, "--workers", "0", "--timeout", "3", inputs=inputs)) == 0
+        out = tmp_path / "cluster"
+        run = _start(LATO + _args(out, "--scheduler", address, "--timeout", "3", inputs=inputs), cwd=REPO, env=env)
+        _wait_for_records(out, "sample", 2, run)
+        victim = next(iter(client.run(os.getpid).values()))
+        os.kill(victim, signal.SIGKILL)  # the nanny restarts it; its tasks are rescheduled
+        assert run.wait(timeout=300) == 0
+        assert _data_files(out) == _data_files(ref)
+        assets = {r["path"]: r for r in __import__("pyarrow.parquet").parquet.read_table(out / "assets.parquet").to_pylist()}
+        hung = assets[str(hang / "scene.gltf")]
+        assert hung["status"] == "failed" and "timed out after 3 s" in hung["reason"]
+        client.close()
+    finally:
+        for p in procs[::-1]:
+            try:
+                os.killpg(p.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
