@@ -75,6 +75,70 @@ def _grid_coords(grid: np.ndarray) -> np.ndarray:
 # ----------------------------------------------------------------------------- vertex octree
 
 
+@numba.njit(cache=True, nogil=True)
+def _quantized_keys(vertices, res):
+    """(N,) int64 linear keys of clip(floor((v + 0.5) * res), 0, res - 1) (float64)."""
+    n = vertices.shape[0]
+    out = np.empty(n, np.int64)
+    rs = np.float64(res)
+    for i in range(n):
+        x = _clampi(np.int64(np.floor((np.float64(vertices[i, 0]) + 0.5) * rs)), 0, res - 1)
+        y = _clampi(np.int64(np.floor((np.float64(vertices[i, 1]) + 0.5) * rs)), 0, res - 1)
+        z = _clampi(np.int64(np.floor((np.float64(vertices[i, 2]) + 0.5) * rs)), 0, res - 1)
+        out[i] = (x * res + y) * res + z
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _shift_keys(keys, res, shift):
+    """Keys at res >> shift of the coordinates (q >> shift) of keys at res."""
+    out = np.empty(keys.shape[0], np.int64)
+    r2 = res >> shift
+    for i in range(keys.shape[0]):
+        k = keys[i]
+        z = k % res
+        xy = k // res
+        out[i] = (((xy // res) >> shift) * r2 + ((xy % res) >> shift)) * r2 + (z >> shift)
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _keys_to_coords(sorted_keys, res, dedupe=False):
+    """(n, 3) int32 coordinates of sorted keys (adjacent duplicates dropped when ``dedupe``)."""
+    n = sorted_keys.shape[0]
+    out = np.empty((n, 3), np.int32)
+    k = 0
+    for i in range(n):
+        if dedupe and i > 0 and sorted_keys[i] == sorted_keys[i - 1]:
+            continue
+        key = sorted_keys[i]
+        z = key % res
+        xy = key // res
+        out[k, 0] = xy // res
+        out[k, 1] = xy % res
+        out[k, 2] = z
+        k += 1
+    return out[:k].copy() if dedupe else out
+
+
+@numba.njit(cache=True, nogil=True)
+def _group_sorted(keys, order):
+    """Distinct sorted keys (n_u,) and the (n,) int32 group id of every input key, given its argsort."""
+    n = keys.shape[0]
+    inverse = np.empty(n, np.int32)
+    uniq = np.empty(n, np.int64)
+    g = -1
+    last = 0
+    for t in range(n):
+        k = keys[order[t]]
+        if g < 0 or k != last:
+            g += 1
+            uniq[g] = k
+            last = k
+        inverse[order[t]] = g
+    return uniq[: g + 1].copy(), inverse
+
+
 @dataclass(frozen=True)
 class VertexOctree:
     """Vertex voxels per level.
@@ -106,18 +170,17 @@ def vertex_octree(vertices: np.ndarray, base_resolution: int = DEFAULT_BASE_RESO
     """Quantize (N, 3) vertices at F = R * 2^L (floor, float64), merge vertices sharing a finest voxel,
     and derive every coarser level as unique(q >> (L - l))."""
     fine_res = base_resolution << levels
-    q = quantize(vertices, fine_res)
-    all_keys = linear_keys(q, fine_res)
-    keys = sorted_unique(all_keys)
-    inverse = np.searchsorted(keys, all_keys)
-    finest = keys_to_coords(keys, fine_res)
+    all_keys = _quantized_keys(np.ascontiguousarray(vertices, dtype=np.float32).reshape(-1, 3), fine_res)
+    order = np.argsort(all_keys)
+    keys, inverse = _group_sorted(all_keys, order)
     out = [None] * (levels + 1)
-    out[levels] = finest
+    out[levels] = _keys_to_coords(keys, fine_res)
     for lvl in range(levels):
         res = base_resolution << lvl
-        out[lvl] = keys_to_coords(sorted_unique(linear_keys(finest >> (levels - lvl), res)), res)
+        coarse = np.sort(_shift_keys(keys, fine_res, levels - lvl))
+        out[lvl] = _keys_to_coords(coarse, res, True)
     n = int(np.asarray(vertices).shape[0])
-    return VertexOctree(out, inverse.reshape(-1).astype(np.int32), n - len(finest), base_resolution, levels)
+    return VertexOctree(out, inverse, n - len(keys), base_resolution, levels)
 
 
 _KEY_RES = 1 << 21  # any res above every coordinate gives lexicographic keys
@@ -161,33 +224,157 @@ class MergedTopology(NamedTuple):
     edges: np.ndarray
 
 
-def _first_unique_rows(rows: np.ndarray) -> np.ndarray:
-    """Sorted indices of the first occurrence of each distinct row of an (n, 3) integer array."""
-    if len(rows) == 0:
-        return np.zeros(0, np.int64)
-    r = np.asarray(rows, dtype=np.int64)
-    n = int(r.max()) + 1
-    if n < (1 << 21):  # one int64 key per row
-        key = (r[:, 0] * n + r[:, 1]) * n + r[:, 2]
-        order = np.argsort(key)
-        s = key[order]
-        starts = np.flatnonzero(np.r_[True, s[1:] != s[:-1]])
-        return np.sort(np.minimum.reduceat(order, starts))
-    order = np.lexsort((r[:, 2], r[:, 1], r[:, 0]))  # stable: ties keep input order
-    s = r[order]
-    new = np.r_[True, np.any(s[1:] != s[:-1], axis=1)]
-    return np.sort(order[new])
+@numba.njit(cache=True, nogil=True, inline="always")
+def _sort3(a, b, c):
+    if a > b:
+        a, b = b, a
+    if b > c:
+        b, c = c, b
+        if a > b:
+            a, b = b, a
+    return a, b, c
 
 
-def unique_edges(faces: np.ndarray, n_vertices: int) -> np.ndarray:
-    """(E, 2) int32 unique undirected edges (i < j, lexicographic) of (M, 3) faces; self-loops dropped."""
-    f = np.asarray(faces, dtype=np.int64)
-    a = f[:, [0, 1, 2]].ravel()
-    b = f[:, [1, 2, 0]].ravel()
-    lo, hi = np.minimum(a, b), np.maximum(a, b)
-    keep = lo != hi
-    key = sorted_unique(lo[keep] * n_vertices + hi[keep])
-    return np.stack([key // n_vertices, key % n_vertices], axis=1).astype(np.int32)
+@numba.njit(cache=True, nogil=True)
+def _sort_small(x):
+    """In-place ascending sort of a 1-D slice (insertion sort when short)."""
+    n = x.shape[0]
+    if n > 32:
+        x[:] = np.sort(x)
+        return
+    for i in range(1, n):
+        v = x[i]
+        j = i - 1
+        while j >= 0 and x[j] > v:
+            x[j + 1] = x[j]
+            j -= 1
+        x[j + 1] = v
+
+
+@numba.njit(cache=True, nogil=True)
+def _remap(faces, vmap):
+    """(M, 3) int32 faces remapped through vmap."""
+    m = faces.shape[0]
+    out = np.empty((m, 3), np.int32)
+    for f in range(m):
+        for c in range(3):
+            out[f, c] = vmap[faces[f, c]]
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _dedupe_faces(rem, n):
+    """Faces (F', 3) int32 of remapped ``rem`` without repeated indices or duplicate vertex sets
+    (first occurrence kept, input order).
+
+    Faces are bucketed by their smallest vertex (counting sort, O(M), buckets in input order);
+    within a bucket the (middle, largest) pair decides duplicates: pairwise for short buckets,
+    a stable sort for long ones.
+    """
+    m = rem.shape[0]
+    ok = np.zeros(m, np.bool_)
+    start = np.zeros(n + 1, np.int64)
+    for f in range(m):
+        a, b, c = rem[f, 0], rem[f, 1], rem[f, 2]
+        if a != b and b != c and a != c:
+            ok[f] = True
+            start[min(a, b, c) + 1] += 1
+    for i in range(n):
+        start[i + 1] += start[i]
+    fill = start[:-1].copy()
+    bucket = np.empty(start[n], np.int64)
+    mid = np.empty(start[n], np.int64)
+    hig = np.empty(start[n], np.int64)
+    for f in range(m):
+        if ok[f]:
+            lo, md, hi = _sort3(rem[f, 0], rem[f, 1], rem[f, 2])
+            t = fill[lo]
+            bucket[t], mid[t], hig[t] = f, md, hi
+            fill[lo] += 1
+    keep = ok.copy()
+    for i in range(n):
+        s, e = start[i], start[i + 1]
+        if e - s < 2:
+            continue
+        if e - s <= 24:
+            for t in range(s + 1, e):
+                for u in range(s, t):
+                    if mid[t] == mid[u] and hig[t] == hig[u]:
+                        keep[bucket[t]] = False
+                        break
+        else:
+            keys = mid[s:e] * n + hig[s:e]
+            order = np.argsort(keys, kind="mergesort")  # stable: first occurrence leads each run
+            for t in range(1, e - s):
+                if keys[order[t]] == keys[order[t - 1]]:
+                    keep[bucket[s + order[t]]] = False
+    cnt = 0
+    for f in range(m):
+        if keep[f]:
+            cnt += 1
+    out = np.empty((cnt, 3), np.int32)
+    k = 0
+    for f in range(m):
+        if keep[f]:
+            out[k, 0], out[k, 1], out[k, 2] = rem[f, 0], rem[f, 1], rem[f, 2]
+            k += 1
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _csr_unique_edges(rem, n):
+    """(E, 2) int32 unique (lo, hi) corner edges of (M, 3) faces, lexicographic, self-loops dropped.
+
+    Counting sort by lo (O(M)), then each lo's short list of hi values is sorted and deduplicated.
+    """
+    m = rem.shape[0]
+    start = np.zeros(n + 1, np.int64)
+    for f in range(m):
+        for c in range(3):
+            a = rem[f, c]
+            b = rem[f, (c + 1) % 3]
+            if a != b:
+                start[min(a, b) + 1] += 1
+    for i in range(n):
+        start[i + 1] += start[i]
+    fill = start[:-1].copy()
+    his = np.empty(start[n], np.int32)
+    for f in range(m):
+        for c in range(3):
+            a = rem[f, c]
+            b = rem[f, (c + 1) % 3]
+            if a != b:
+                lo = min(a, b)
+                his[fill[lo]] = max(a, b)
+                fill[lo] += 1
+    e = 0
+    for i in range(n):
+        s, t = start[i], start[i + 1]
+        if t > s:
+            seg = his[s:t]
+            _sort_small(seg)
+            e += 1
+            for j in range(1, t - s):
+                if seg[j] != seg[j - 1]:
+                    e += 1
+    out = np.empty((e, 2), np.int32)
+    k = 0
+    for i in range(n):
+        s, t = start[i], start[i + 1]
+        for j in range(s, t):
+            if j == s or his[j] != his[j - 1]:
+                out[k, 0] = i
+                out[k, 1] = his[j]
+                k += 1
+    return out
+
+
+def unique_edges(faces: np.ndarray, n_vertices: int, vertex_map: np.ndarray | None = None) -> np.ndarray:
+    """(E, 2) int32 unique undirected edges (i < j, lexicographic) of (M, 3) faces (optionally remapped
+    through (N,) ``vertex_map`` first); self-loops dropped. Indices must be < ``n_vertices``."""
+    f = np.ascontiguousarray(faces).reshape(-1, 3)
+    rem = f.astype(np.int32) if vertex_map is None else _remap(f, np.ascontiguousarray(vertex_map))
+    return _csr_unique_edges(rem, int(n_vertices))
 
 
 def merged_topology(faces: np.ndarray, vertex_map: np.ndarray) -> MergedTopology:
@@ -198,13 +385,10 @@ def merged_topology(faces: np.ndarray, vertex_map: np.ndarray) -> MergedTopology
     edges: unique undirected edges of ALL remapped original faces (collapsed faces included),
     self-loops dropped, i < j, lexicographic.
     """
-    vm = np.asarray(vertex_map, dtype=np.int64)
-    mf = vm[np.asarray(faces, dtype=np.int64)]
+    vm = np.ascontiguousarray(vertex_map)
     n = int(vm.max()) + 1 if vm.size else 1
-    ok = (mf[:, 0] != mf[:, 1]) & (mf[:, 1] != mf[:, 2]) & (mf[:, 2] != mf[:, 0])
-    kept = mf[ok]
-    kept = kept[_first_unique_rows(np.sort(kept, axis=1))]
-    return MergedTopology(kept.astype(np.int32), unique_edges(mf, n))
+    rem = _remap(np.ascontiguousarray(faces).reshape(-1, 3), vm)
+    return MergedTopology(_dedupe_faces(rem, n), _csr_unique_edges(rem, n))
 
 
 # ----------------------------------------------------------------------------- active voxels
@@ -278,6 +462,7 @@ def _mark_triangles(vertices, faces, res, grid):
     t = np.empty((3, 3), np.float64)
     lo = np.empty(3, np.int64)
     hi = np.empty(3, np.int64)
+    cell = np.zeros(3, np.int64)
     rs = np.float64(res)
     for f in range(faces.shape[0]):
         for c in range(3):
@@ -315,7 +500,6 @@ def _mark_triangles(vertices, faces, res, grid):
         su = -nu / nw
         sv = -nv / nw
         base = t[0, w] - su * t[0, ua] - sv * t[0, va]
-        cell = np.zeros(3, np.int64)
         for i in range(lo[ua], hi[ua] + 1):
             for j in range(lo[va], hi[va] + 1):
                 z0 = base + su * i + sv * j

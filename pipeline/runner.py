@@ -104,31 +104,28 @@ def normalize_task(ref: AssetRef, stage: StageDir, config: NormalizeConfig) -> d
 
 
 def sample_task(asset_id: str, meshes: StageDir, stage: StageDir, config: SampleConfig, normalize: NormalizeConfig) -> dict:
-    """Worker side: sample + label one normalized asset under the guard; commit; return its stats."""
+    """Worker side: sample + label one normalized asset under the guard; commit; return its stats.
+
+    The guarded child only computes (numpy/numba); Parquet I/O stays in the worker process, since
+    Arrow's allocator and thread pool are not safe to use in a child forked from a threaded process.
+    """
     from pipeline.errors import AssetError
+    from pipeline.process import row_stats, sample_row
 
     preload()
     warm_up()
     start = time.perf_counter()
-    try:
-        stats = run_guarded(_sample_piece, asset_id, meshes, stage, config, limits=normalize.limits())
-        record = {"status": "ok", **stats}
-    except AssetError as err:
-        record = {"status": "failed", "reason": f"sample stage: {err}"}
-    record["sample_seconds"] = round(time.perf_counter() - start, 4)
-    stage.commit(asset_id, record, None)
-    return record
-
-
-def _sample_piece(asset_id: str, meshes: StageDir, stage: StageDir, config: SampleConfig) -> dict:
-    from pipeline.process import row_stats, sample_row
-
     (mesh,) = meshes.read_piece(asset_id).to_pylist()
     vertices, faces = fmt.decode_mesh_row(mesh)
-    row = sample_row(asset_id, vertices, faces, mesh["center"], mesh["scale"], config)
-    table = fmt.table_from_rows([row], fmt.SHARD_SCHEMA)
-    fmt.write_table_atomic(table, stage.piece_path(asset_id))
-    return row_stats(row)
+    try:
+        row = run_guarded(sample_row, asset_id, vertices, faces, mesh["center"], mesh["scale"], config,
+                          limits=normalize.limits())
+        record = {"status": "ok", **row_stats(row)}
+    except AssetError as err:
+        row, record = None, {"status": "failed", "reason": f"sample stage: {err}"}
+    record["sample_seconds"] = round(time.perf_counter() - start, 4)
+    stage.commit(asset_id, record, row)
+    return record
 
 
 def pack_task(job: dict, stage: StageDir, row_group: int) -> dict:

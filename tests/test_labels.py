@@ -100,6 +100,7 @@ def test_merged_topology_laws(mesh):
     mf = oc.vertex_map[f]
     ref = {tuple(sorted(p)) for tri in mf.tolist() for p in ((tri[0], tri[1]), (tri[1], tri[2]), (tri[2], tri[0])) if p[0] != p[1]}
     assert as_set(e) == ref
+    assert np.array_equal(labels.unique_edges(f, n, oc.vertex_map), e)
     tf = topo.faces
     assert tf.dtype == np.int32 and np.all((tf[:, 0] != tf[:, 1]) & (tf[:, 1] != tf[:, 2]) & (tf[:, 0] != tf[:, 2]))
     assert len(as_set(np.sort(tf, axis=1))) == len(tf)
