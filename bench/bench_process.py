@@ -32,6 +32,7 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 from pipeline import labels, vdf  # noqa: E402
+from pipeline.process import process_asset  # noqa: E402
 
 DEFAULT_MESH = "/work/shared/corpus/obj/c3d_nefertiti.obj"
 
@@ -59,21 +60,9 @@ def icosphere(n_faces):
 
 
 def compute_all(vertices, faces, asset_id, seed, n_points=vdf.DEFAULT_N_POINTS, base_resolution=128, levels=3):
-    """Ours: samples (stored form), points, (K, 15) features, active voxels, octree, merged topology."""
-    samples = vdf.sample_surface(vertices, faces, n_points, asset_id, seed)
-    points, face_index = vdf.decode_points(vertices, faces, samples)
-    features = vdf.vdf_features(vertices, faces, points, face_index)
-    active = labels.active_voxels(vertices, faces, points, base_resolution)
-    octree = labels.vertex_octree(vertices, base_resolution, levels)
-    topology = labels.merged_topology(faces, octree.vertex_map)
-    return {
-        "samples": samples,
-        "features": features,
-        "active": active,
-        "octree": octree,
-        "faces": topology.faces,
-        "edges": topology.edges,
-    }
+    """Ours: ``pipeline.process_asset`` on the arrays (samples, (K, 15) features, active voxels, octree, edges)."""
+    return process_asset((vertices, faces), n_points=n_points, seed=seed, base_resolution=base_resolution,
+                         levels=levels, asset_id=asset_id)
 
 
 def naive(vertices, faces, n_points, base_resolution=128, levels=3):
@@ -157,7 +146,7 @@ def memory_child(n_faces, k, res, levels):
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
     hwm = _proc_status_kib("VmHWM") if reset else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    print(f"{len(f)} {len(v)} {dt:.4f} {peak / 2**20:.1f} {hwm / 1024:.1f} {rss_before / 1024:.1f} {len(out['active'])} {int(reset)}")
+    print(f"{len(f)} {len(v)} {dt:.4f} {peak / 2**20:.1f} {hwm / 1024:.1f} {rss_before / 1024:.1f} {len(out['active_voxels'])} {int(reset)}")
 
 
 def main():
@@ -190,7 +179,7 @@ def main():
     print()
     print(f"{'recipe':<58}{'seconds':>10}")
     print(f"{'(a) naive: trimesh sample + gather + np.unique voxels':<58}{t_naive:>10.4f}")
-    print(f"{'(b) ours: compute_all (exact tri-box active voxels)':<58}{t_ours:>10.4f}")
+    print(f"{'(b) ours: process_asset((vertices, faces))':<58}{t_ours:>10.4f}")
     print(f"{'speedup (a)/(b)':<58}{t_naive / t_ours:>9.1f}x")
     print("ours by stage (s): " + ", ".join(f"{key} {val:.4f}" for key, val in st.items()))
 
@@ -199,10 +188,10 @@ def main():
                "--points", str(k), "--resolution", str(res), "--levels", str(lv)]
         out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout.split()
         n_f, n_v, dt, tm_peak, rss, rss0, n_act, reset = out
-        what = "peak RSS during compute_all" if reset == "1" else "peak RSS of the whole process"
+        what = "peak RSS during process_asset" if reset == "1" else "peak RSS of the whole process"
         print()
         print(f"memory, one asset: icosphere {n_f} faces / {n_v} vertices, K = {k} (fresh process, first call)")
-        print(f"  compute_all time              {float(dt):.4f} s   ({n_act} active voxels)")
+        print(f"  process_asset time            {float(dt):.4f} s   ({n_act} active voxels)")
         print(f"  tracemalloc peak (numpy)      {float(tm_peak):.1f} MiB")
         print(f"  {what:<30}{float(rss):.1f} MiB   (RSS just before: {float(rss0):.1f} MiB, incl. interpreter + mesh)")
 

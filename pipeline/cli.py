@@ -103,6 +103,14 @@ def cmd_oracle(args) -> int:
     return 0
 
 
+def cmd_format(args) -> int:
+    from pipeline.format import SCHEMA_VERSION, format_doc
+
+    print(f"schema_version {SCHEMA_VERSION}\n")
+    print(format_doc())
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="lato", description="LATO-style mesh dataset pipeline.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -146,6 +154,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", metavar="PATH", default=None, help="write one JSON object per asset (JSON lines)")
     p.add_argument("--points", type=int, default=100_000, help="surface points per side for the distances (default 100k)")
     p.set_defaults(func=cmd_oracle)
+
+    p = sub.add_parser("format", help="print the on-disk format: every table's columns, types and meaning",
+                       description="Print the specification of assets.parquet, meshes/*.parquet and shards/*.parquet.")
+    p.set_defaults(func=cmd_format)
 
     p = sub.add_parser("show", help="write one asset's arrays to an .npz file",
                        description="Write the arrays of ASSET_ID in DIR (vertices, faces, and what later stages stored) to an .npz.")

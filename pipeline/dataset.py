@@ -16,7 +16,6 @@ from pipeline import format as fmt
 
 ASSETS_FILE = "assets.parquet"
 MESHES_DIR = "meshes"
-MESHES_PER_FILE_BYTES = 256 << 20
 MESH_ROW_GROUP = 16
 
 
@@ -38,30 +37,6 @@ def read_assets(out_dir: str) -> list[dict]:
     table = pq.read_table(path)
     fmt.check_schema(table.schema, fmt.ASSETS_SCHEMA, path)
     return table.to_pylist()
-
-
-def write_meshes(out_dir: str, meshes: list[tuple[dict, np.ndarray, np.ndarray]]) -> dict[str, str]:
-    """Write (record, vertices, faces) in the given order into meshes/meshes-NNNNN.parquet files.
-
-    Files are cut when they pass MESHES_PER_FILE_BYTES; returns {asset_id: relative file path}.
-    """
-    where, batch, size, n = {}, [], 0, 0
-    for rec, v, f in meshes:
-        batch.append(fmt.mesh_row(rec["asset_id"], v, f, rec["center"], rec["scale"]))
-        size += v.nbytes + f.nbytes
-        if size >= MESHES_PER_FILE_BYTES:
-            where.update(_write_mesh_file(out_dir, n, batch))
-            batch, size, n = [], 0, n + 1
-    if batch:
-        where.update(_write_mesh_file(out_dir, n, batch))
-    return where
-
-
-def _write_mesh_file(out_dir: str, n: int, rows: list[dict]) -> dict[str, str]:
-    rel = os.path.join(MESHES_DIR, f"meshes-{n:05d}.parquet")
-    table = fmt.table_from_rows(rows, fmt.MESHES_SCHEMA)
-    fmt.write_table_atomic(table, os.path.join(out_dir, rel), row_group_size=MESH_ROW_GROUP)
-    return {r["asset_id"]: rel for r in rows}
 
 
 def read_mesh(out_dir: str, asset_id: str, mesh_file: str) -> tuple[np.ndarray, np.ndarray]:

@@ -168,12 +168,22 @@ def table_from_rows(rows: list[dict], schema: pa.Schema) -> pa.Table:
     return pa.Table.from_pydict(cols, schema=schema)
 
 
-def write_table_atomic(table: pa.Table, path: str, *, row_group_size: int | None = None) -> None:
+# random bits do not compress: leave these blobs raw and save the codec's time
+_RAW_COLUMNS = ("sample_bary", "edge_sample_t")
+
+
+def _compression(table: pa.Table, codec: str):
+    if codec == "none":
+        return "none"
+    return {name: ("none" if name in _RAW_COLUMNS else codec) for name in table.column_names}
+
+
+def write_table_atomic(table: pa.Table, path: str, *, row_group_size: int | None = None, codec: str = COMPRESSION) -> None:
     """Write a Parquet file under a temporary name in the same folder, then rename it into place."""
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     tmp = f"{path}.tmp-{uuid.uuid4().hex[:8]}"
     try:
-        pq.write_table(table, tmp, compression=COMPRESSION, row_group_size=row_group_size,
+        pq.write_table(table, tmp, compression=_compression(table, codec), row_group_size=row_group_size,
                        write_statistics=["asset_id"] if "asset_id" in table.column_names else True)
         os.replace(tmp, path)
     finally:
@@ -194,11 +204,15 @@ def check_schema(actual: pa.Schema, expected: pa.Schema, where: str) -> None:
         raise ValueError(f"{where}: schema differs from the spec (missing {missing}, unexpected {extra}, wrong type {wrong})")
 
 
+def _cell(text: str) -> str:
+    return text.replace("|", "\\|")
+
+
 def format_doc() -> str:
     """Markdown tables of every column (kept in the README)."""
     out = []
     for title, fields in (("assets.parquet", _ASSET_FIELDS), ("meshes/*.parquet", _MESH_FIELDS), ("shards/*.parquet", _SHARD_FIELDS)):
         out.append(f"#### `{title}`\n\n| column | type | meaning |\n|---|---|---|")
-        out.extend(f"| `{n}` | {t} | {d} |" for n, t, d in fields)
+        out.extend(f"| `{n}` | {t} | {_cell(d)} |" for n, t, d in fields)
         out.append("")
     return "\n".join(out)

@@ -13,7 +13,6 @@ import json
 import time
 from dataclasses import asdict, dataclass
 
-import numpy as np
 
 from pipeline.clean import CleanMesh, clean_and_normalize, face_areas, geometry_hash
 from pipeline.errors import AssetError
@@ -137,7 +136,3 @@ def _set_duplicate(rec: dict, first: dict, why: str) -> None:
     rec["status"] = "duplicate"
     rec["duplicate_of"] = first["asset_id"]
     rec["reason"] = f"{why} to {first['asset_id']} ({first['source']})"
-
-
-def mesh_arrays(mesh: CleanMesh) -> dict[str, np.ndarray]:
-    return {"vertices": mesh.vertices, "faces": mesh.faces}

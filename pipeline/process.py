@@ -55,14 +55,19 @@ def warm_up() -> None:
     _WARM.append(True)
 
 
-def compute(vertices: np.ndarray, faces: np.ndarray, asset_id: str, config: SampleConfig) -> dict:
-    """Samples + labels of one clean mesh: the stored parts and the decoded arrays (no features)."""
+def compute(vertices: np.ndarray, faces: np.ndarray, asset_id: str, config: SampleConfig, features: bool = False) -> dict:
+    """Samples + labels of one clean mesh: the stored parts, the decoded points, and the (K, 15)
+    features when asked (the stored row does not need them)."""
     samples = vdf.sample_surface(vertices, faces, config.n_points, asset_id, config.seed, config.edge_fraction)
-    points, _ = _decode_all_points(vertices, faces, samples)
+    if features:
+        points, feats = vdf.sample_features(vertices, faces, samples)
+    else:
+        (points, _), feats = _decode_all_points(vertices, faces, samples), None
     active = labels.active_voxels(vertices, faces, points, config.base_resolution, config.point_dilation)
     octree = labels.vertex_octree(vertices, config.base_resolution, config.levels)
     topo = labels.merged_topology(faces, octree.vertex_map)
-    out = {"samples": samples, "points": points, "active_voxels": active, "octree": octree, "topology": topo}
+    out = {"samples": samples, "points": points, "features": feats, "active_voxels": active, "octree": octree,
+           "topology": topo}
     if config.edge_voxels:
         out["edge_voxels"] = labels.edge_voxels(vertices, vdf.mesh_edges(faces), config.base_resolution, config.levels)
     return out
@@ -153,10 +158,9 @@ def process_asset(source, *, n_points: int = vdf.DEFAULT_N_POINTS, seed: int = 0
                           edge_fraction=edge_fraction, edge_voxels=edge_voxels)
     vertices, faces, default_id = _load_source(source)
     asset_id = default_id if asset_id is None else asset_id
-    c = compute(vertices, faces, asset_id, config)
-    _, features = vdf.sample_features(vertices, faces, c["samples"])
+    c = compute(vertices, faces, asset_id, config, features=True)
     out = {"vertices": vertices, "faces": faces}
-    out.update(_feature_arrays(features))
+    out.update(_feature_arrays(c["features"]))
     out["active_voxels"] = c["active_voxels"]
     out.update({f"vertex_voxels_{lvl}": q for lvl, q in enumerate(c["octree"].vertex_voxels)})
     out["edges"] = c["topology"].edges

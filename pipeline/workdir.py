@@ -58,7 +58,7 @@ class StageDir:
         """Write the piece (when there is one), then the record, each atomically."""
         if row is not None:
             table = fmt.table_from_rows([row], self.schema)
-            fmt.write_table_atomic(table, self.piece_path(asset_id))
+            fmt.write_table_atomic(table, self.piece_path(asset_id), codec="none")  # temporary: speed over size
         _write_json_atomic(self._record_path(asset_id), record)
 
     def read_piece(self, asset_id: str) -> pa.Table:
