@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 EXIT_ASSETS_FAILED = 3
@@ -45,6 +46,11 @@ def _run(args, sample) -> int:
     from pipeline.executors import make_executor
     from pipeline.runner import RunConfig, run
 
+    from pipeline.inputs import InputError
+
+    missing = [i for i in args.inputs if not os.path.exists(i)]
+    if missing:  # before a cluster is started for nothing
+        raise InputError(f"input {missing[0]!r} does not exist (expected a mesh file, a folder or a manifest)")
     config = RunConfig(normalize=normalize_config(args), sample=sample, shard_bytes=args.shard_bytes)
     executor = make_executor(args.workers, args.scheduler)
     try:

@@ -51,6 +51,8 @@ class DaskExecutor:
             self.cluster = LocalCluster(n_workers=n_workers or os.cpu_count() or 1, threads_per_worker=1,
                                         processes=True, dashboard_address=":0", silence_logs=logging.ERROR)
             self.client = Client(self.cluster)
+        # before any task: heavy imports in each worker's main thread (see _preload_plugin)
+        self.client.register_plugin(_preload_plugin(), name="lato-preload")
         self.n_workers = max(1, len(self.client.scheduler_info().get("workers", {})))
         self.dashboard = self.client.dashboard_link
         self.window = window_per_worker
@@ -93,6 +95,30 @@ class DaskExecutor:
         self.client.close()
         if self.cluster is not None:
             self.cluster.close()
+
+
+def _preload_plugin():
+    """A WorkerPlugin that runs ``pipeline.normalize.preload`` in the worker process's main thread.
+
+    Tasks run in the worker's executor thread, and whichever thread first imports pymeshlab owns
+    the Qt objects its plugin loader creates (Qt's per-thread data, QThreadData). When the worker
+    closes, that thread exits and Qt frees its QThreadData; at process exit pymeshlab's static
+    PluginManager destructor then decrements the freed block's refcount (a use-after-free that
+    corrupts glibc's free lists: "malloc_consolidate(): unaligned fastbin chunk detected", SIGABRT).
+    Plugin setup runs on the worker's event loop, in the main thread, which lives until exit; the
+    tasks' own ``preload()`` is then a no-op. Also applies to workers that join or restart later.
+    """
+    from distributed import WorkerPlugin
+
+    class Preload(WorkerPlugin):
+        name = "lato-preload"
+
+        def setup(self, worker) -> None:
+            from pipeline.normalize import preload
+
+            preload()
+
+    return Preload()
 
 
 def _allowed_failures() -> int:
