@@ -127,3 +127,12 @@ def test_real_cluster_survives_a_killed_worker_and_a_hanging_asset(tmp_path):
                 os.killpg(p.pid, signal.SIGKILL)
             except ProcessLookupError:
                 pass
+
+
+def test_workers_exit_cleanly(tmp_path):
+    """pymeshlab imported from a task thread used to make every worker abort at exit (glibc heap error)."""
+    out = tmp_path / "clean"
+    proc = subprocess.run(LATO + _args(out, "--workers", "2"), cwd=REPO, capture_output=True, text=True, timeout=300)
+    time.sleep(1)  # worker processes print on their way out
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "malloc" not in proc.stderr and "Aborted" not in proc.stderr, proc.stderr[-2000:]
