@@ -23,6 +23,8 @@ from typing import NamedTuple
 import numba
 import numpy as np
 
+from pipeline.arrays import sorted_unique  # noqa: F401  (re-exported: part of this module's API)
+
 DEFAULT_BASE_RESOLUTION = 128
 DEFAULT_LEVELS = 3
 
@@ -37,8 +39,19 @@ def quantize(x: np.ndarray, resolution: int) -> np.ndarray:
 
 
 def voxel_centers(q: np.ndarray, resolution: int) -> np.ndarray:
-    """(n, 3) float32 voxel centres ``(q + 0.5) / res - 0.5`` of (n, 3) integer coordinates."""
-    return ((np.asarray(q, dtype=np.float64) + 0.5) / resolution - 0.5).astype(np.float32)
+    """(n, 3) float32 voxel centres ``(q + 0.5) / res - 0.5`` of (n, 3) integer coordinates.
+
+    The vertex anchor everywhere in this project. The public LATO decoder uses the corner
+    ``q / res - 0.5``; we quantize with floor, so the centre is the unbiased representative.
+    """
+    if resolution <= 0:
+        raise ValueError(f"resolution must be positive, got {resolution}")
+    q = np.asarray(q)
+    if q.size == 0:
+        return np.zeros((0, 3), dtype=np.float32)
+    if q.ndim != 2 or q.shape[1] != 3:
+        raise ValueError(f"q must have shape (n, 3), got {q.shape}")
+    return ((q.astype(np.float64) + 0.5) / resolution - 0.5).astype(np.float32)
 
 
 def linear_keys(q: np.ndarray, resolution: int) -> np.ndarray:
@@ -53,18 +66,6 @@ def keys_to_coords(keys: np.ndarray, resolution: int) -> np.ndarray:
     z = keys % resolution
     xy = keys // resolution
     return np.stack([xy // resolution, xy % resolution, z], axis=1).astype(np.int32)
-
-
-def sorted_unique(keys: np.ndarray) -> np.ndarray:
-    """Sorted distinct values of a 1-D array (np.sort + adjacent compare; far faster than np.unique
-    for large int64 arrays in numpy 2.x)."""
-    s = np.sort(np.asarray(keys).ravel())
-    if len(s) < 2:
-        return s
-    keep = np.empty(len(s), bool)
-    keep[0] = True
-    np.not_equal(s[1:], s[:-1], out=keep[1:])
-    return s[keep]
 
 
 def _grid_coords(grid: np.ndarray) -> np.ndarray:

@@ -33,6 +33,8 @@ index triples, i.e. they assume both meshes index the same vertex array.
 from __future__ import annotations
 
 import numpy as np
+
+from pipeline.arrays import sorted_unique
 from scipy.spatial import cKDTree
 
 _PACK_BITS = 21  # three 21-bit indices fit in a non-negative int64
@@ -199,21 +201,6 @@ def face_keys(*faces: np.ndarray, force_void: bool = False) -> tuple[np.ndarray,
     rows = stacked.view(np.dtype((np.void, 3 * stacked.itemsize))).ravel()
     inverse = np.unique(rows, return_inverse=True)[1].reshape(-1).astype(np.int64)
     return tuple(np.split(inverse, np.cumsum([len(f) for f in sorted_faces])[:-1]))
-
-
-def sorted_unique(x: np.ndarray) -> np.ndarray:
-    """Sorted distinct values of a 1-D array: (K,) -> (K',) same dtype.
-
-    Sort + neighbour compare; much faster than ``np.unique`` on numpy 2.4
-    for large int64 arrays.
-    """
-    x = np.sort(np.asarray(x).ravel())
-    if len(x) == 0:
-        return x
-    keep = np.empty(len(x), dtype=bool)
-    keep[0] = True
-    np.not_equal(x[1:], x[:-1], out=keep[1:])
-    return x[keep]
 
 
 def _ratio(num: int, den: int) -> float:

@@ -14,6 +14,7 @@ import numpy as np
 
 from pipeline import format as fmt
 from pipeline import labels, vdf
+from pipeline.arrays import sorted_unique
 
 
 @dataclass(frozen=True)
@@ -139,7 +140,7 @@ def _octree_levels(finest: np.ndarray, base: int, levels: int) -> dict[str, np.n
     out = {}
     for lvl in range(levels + 1):
         res = base << lvl
-        keys = labels.sorted_unique(labels.linear_keys(finest >> (levels - lvl), res))
+        keys = sorted_unique(labels.linear_keys(finest >> (levels - lvl), res))
         out[f"vertex_voxels_{lvl}"] = labels.keys_to_coords(keys, res)
     return out
 

@@ -17,25 +17,9 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from pipeline.metrics import face_keys, sorted_unique
-
-
-def voxel_centers(q: np.ndarray, resolution: int) -> np.ndarray:
-    """Voxel indices to positions in [-0.5, 0.5]^3: (q + 0.5) / resolution - 0.5.
-
-    q: (n, 3) int voxel indices in [0, resolution).  Returns (n, 3) float32.
-    The anchor is the voxel CENTRE.  (The public LATO decoder uses the corner,
-    q / res - 0.5; we quantise with floor, so the centre is the unbiased
-    representative of the voxel.  The two differ by half a finest voxel.)
-    """
-    if resolution <= 0:
-        raise ValueError(f"resolution must be positive, got {resolution}")
-    q = np.asarray(q)
-    if q.size == 0:
-        return np.zeros((0, 3), dtype=np.float32)
-    if q.ndim != 2 or q.shape[1] != 3:
-        raise ValueError(f"q must have shape (n, 3), got {q.shape}")
-    return ((q.astype(np.float64) + 0.5) / resolution - 0.5).astype(np.float32)
+from pipeline.arrays import sorted_unique
+from pipeline.labels import voxel_centers  # noqa: F401  (the project's one vertex anchor)
+from pipeline.metrics import face_keys
 
 
 def _clean_edges(edges: np.ndarray, n_vertices: int) -> np.ndarray:

@@ -39,6 +39,9 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
+from pipeline.arrays import sorted_unique
+from pipeline.labels import unique_edges
+
 DEFAULT_N_POINTS = 819_200
 BARY_BITS = 20
 BARY_BYTES = 5
@@ -67,12 +70,6 @@ def _as_faces(faces: np.ndarray) -> np.ndarray:
 
 def _index_dtype(n: int):
     return np.int32 if n < 2**31 else np.int64
-
-
-def _sorted_unique(x: np.ndarray) -> np.ndarray:
-    """Sorted distinct values of a 1-D array (np.sort based; np.unique is slow on big int64 arrays)."""
-    s = np.sort(np.asarray(x).ravel())
-    return s[np.r_[True, s[1:] != s[:-1]]] if len(s) else s
 
 
 def sample_rng(asset_id: str, seed: int) -> np.random.Generator:
@@ -505,13 +502,8 @@ def vdf_fields(vertices, faces, points, face_index) -> VDFFields:
 def mesh_edges(faces) -> np.ndarray:
     """(E, 2) int64 unique undirected edges (i < j), sorted lexicographically; self-loops dropped."""
     f = _as_faces(faces)
-    a = f[:, [0, 1, 2]].ravel()
-    b = f[:, [1, 2, 0]].ravel()
-    lo, hi = np.minimum(a, b), np.maximum(a, b)
-    keep = lo != hi
     n = int(f.max()) + 1 if f.size else 1
-    key = _sorted_unique(lo[keep] * n + hi[keep])
-    return np.stack([key // n, key % n], axis=1)
+    return unique_edges(f, n).astype(np.int64)
 
 
 def _edge_corners(vertices, faces, edges):
@@ -559,7 +551,7 @@ def edge_triplets(vertices, faces, edges, edge_ids) -> EdgeTriplets:
     v = _as_vertices(vertices)
     edges = np.ascontiguousarray(edges, dtype=np.int64)
     ids = np.asarray(edge_ids, dtype=np.int64).ravel()
-    uniq = _sorted_unique(ids)
+    uniq = sorted_unique(ids)
     eid, face, opp, normals = _edge_corners(v, faces, edges)
     want = np.full(len(edges), -1, np.int64)
     want[uniq] = np.arange(len(uniq))

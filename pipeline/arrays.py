@@ -1,0 +1,19 @@
+"""Small array helpers shared by the geometry modules."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def sorted_unique(x: np.ndarray) -> np.ndarray:
+    """Sorted distinct values of a 1-D array: (K,) -> (K',), same dtype.
+
+    Sort + neighbour compare; ``np.unique`` is several times slower on large int64 arrays in numpy 2.x.
+    """
+    s = np.sort(np.asarray(x).ravel())
+    if len(s) < 2:
+        return s
+    keep = np.empty(len(s), dtype=bool)
+    keep[0] = True
+    np.not_equal(s[1:], s[:-1], out=keep[1:])
+    return s[keep]
