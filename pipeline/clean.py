@@ -109,16 +109,21 @@ def _compact(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _weld(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
-    """Merge vertices at bit-identical positions (-0.0 == 0.0); first occurrence order is kept."""
-    _, first, inverse = np.unique(v, axis=0, return_index=True, return_inverse=True)
-    inverse = inverse.reshape(-1)
-    n_unique = len(first)
+    """Merge vertices at bit-identical positions (-0.0 == 0.0); first-occurrence order is kept."""
+    v = v + v.dtype.type(0.0)  # -0.0 -> +0.0, so equal values compare equal
+    order = np.lexsort(v.T[::-1])  # stable: equal rows keep input order
+    s = v[order]
+    new = np.r_[True, np.any(s[1:] != s[:-1], axis=1)]
+    n_unique = int(new.sum())
     if n_unique == len(v):
         return v, f, 0
-    order = np.argsort(first, kind="stable")  # new id by first occurrence
+    group = np.cumsum(new) - 1  # group id of each sorted row
+    first = order[new]  # first occurrence of each group (stable sort)
     rank = np.empty(n_unique, dtype=np.int64)
-    rank[order] = np.arange(n_unique)
-    return v[np.sort(first)], rank[inverse][f], len(v) - n_unique
+    rank[np.argsort(first, kind="stable")] = np.arange(n_unique)  # new ids in first-occurrence order
+    inverse = np.empty(len(v), dtype=np.int64)
+    inverse[order] = rank[group]
+    return v[np.sort(first)], inverse[f], len(v) - n_unique
 
 
 def _drop_repeated_index(f: np.ndarray) -> tuple[np.ndarray, int]:
@@ -129,7 +134,9 @@ def _drop_repeated_index(f: np.ndarray) -> tuple[np.ndarray, int]:
 def _drop_duplicate_faces(f: np.ndarray) -> tuple[np.ndarray, int]:
     """Keep the first face of each vertex set (a flipped copy counts as a duplicate)."""
     key = np.sort(f, axis=1)
-    _, first = np.unique(key, axis=0, return_index=True)
+    order = np.lexsort(key.T[::-1])  # stable: the first face of a set sorts first
+    s = key[order]
+    first = order[np.r_[True, np.any(s[1:] != s[:-1], axis=1)]]
     first.sort()
     return f[first], len(f) - len(first)
 

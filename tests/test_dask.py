@@ -136,3 +136,20 @@ def test_workers_exit_cleanly(tmp_path):
     time.sleep(1)  # worker processes print on their way out
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "malloc" not in proc.stderr and "Aborted" not in proc.stderr, proc.stderr[-2000:]
+
+
+@pytest.mark.slow
+def test_whole_shared_corpus(corpus, tmp_path):
+    """All 53 real files of ../shared/corpus on a 2-worker cluster: every asset gets a status, every
+    failure a reason that is not an internal error, and the output verifies."""
+    import pyarrow.parquet as pq
+
+    out = tmp_path / "corpus"
+    assert main(["shards", str(corpus), "--out", str(out), "--points", "50000", "--workers", "2", "--quiet",
+                 "--max-failed", "-1"]) == 0
+    rows = pq.read_table(out / "assets.parquet").to_pylist()
+    assert len(rows) == 53
+    failed = [r for r in rows if r["status"] == "failed"]
+    assert all(r["reason"] and "internal error" not in r["reason"] for r in failed), failed
+    assert len(failed) <= 8 and sum(r["status"] == "ok" for r in rows) >= 45
+    assert main(["verify", str(out)]) == 0
