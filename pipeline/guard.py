@@ -45,13 +45,15 @@ def run_guarded(fn: Callable[..., Any], *args, limits: GuardLimits | None) -> An
     os.close(write_fd)
     try:
         payload, timed_out = _read_all(read_fd, limits.timeout_s)
+    except BaseException:  # Ctrl-C or the task being cancelled: never leave the child behind
+        _kill(pid)
+        raise
     finally:
         os.close(read_fd)
     if timed_out:
-        os.kill(pid, signal.SIGKILL)
-    _, status = os.waitpid(pid, 0)
-    if timed_out:
+        _kill(pid)
         raise AssetError(f"timed out after {limits.timeout_s:g} s (per-asset time limit, --timeout)")
+    _, status = os.waitpid(pid, 0)
     if not payload:
         raise AssetError(_death_reason(status, limits))
     kind, value = pickle.loads(payload)
@@ -60,9 +62,19 @@ def run_guarded(fn: Callable[..., Any], *args, limits: GuardLimits | None) -> An
     raise value
 
 
+def _kill(pid: int) -> None:
+    try:
+        os.kill(pid, signal.SIGKILL)
+        os.waitpid(pid, 0)
+    except (ProcessLookupError, ChildProcessError):
+        pass
+
+
 def _child(fn, args, limits: GuardLimits, fd: int) -> None:
     code = 0
     try:
+        # a self-destruct in case the parent dies without killing us (e.g. kill -9 of a worker)
+        signal.alarm(int(limits.timeout_s) + 10)
         _limit_memory(limits.max_memory_bytes)
         try:
             result = ("ok", fn(*args))

@@ -221,3 +221,25 @@ def test_run_goes_on_and_exit_status_counts_failures(tmp_path, capsys):
     rows = pq.read_table(out / "assets.parquet").to_pylist()
     assert [r["status"] for r in rows] == ["failed", "failed", "ok"]
     assert all(r["reason"] for r in rows[:2]) and rows[2]["reason"] == ""
+
+
+def test_guard_leaves_no_child_behind_on_interrupt():
+    import signal as sig
+    import threading
+
+    children_before = set(os.listdir("/proc"))
+    timer = threading.Timer(0.5, lambda: os.kill(os.getpid(), sig.SIGINT))
+    timer.start()
+    with pytest.raises(KeyboardInterrupt):
+        run_guarded(_hang, limits=GuardLimits(timeout_s=30, max_memory_bytes=1 << 30))
+    time.sleep(0.2)
+    hung = [p for p in set(os.listdir("/proc")) - children_before if p.isdigit() and _is_child_of_us(p)]
+    assert hung == []
+
+
+def _is_child_of_us(pid: str) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return int(fh.read().rsplit(")", 1)[1].split()[1]) == os.getpid()
+    except OSError:
+        return False
