@@ -64,7 +64,7 @@ _ASSET_FIELDS = [
     ("center", pa.list_(pa.float64(), 3), "bounding-box centre in source units: original = normalized * scale + center"),
     ("scale", pa.float64(), "largest bounding-box extent in source units"),
     ("geometry_hash", pa.string(), "sha256 of the cleaned geometry, independent of vertex/face order"),
-    ("mesh_file", pa.string(), "file under meshes/ that holds the cleaned mesh ('' unless ok)"),
+    ("mesh_file", pa.string(), "file under meshes/ that holds the cleaned mesh ('' when normalization produced none)"),
     ("seconds", pa.float64(), "wall time spent on this asset by the normalize stage"),
     ("n_points", pa.int64(), "sample stage: K (null in a normalize-only run)"),
     ("n_active_voxels", pa.int64(), "sample stage: active voxels at R"),

@@ -236,10 +236,10 @@ def _assign(records: list[dict], files: list[dict], column: str) -> None:
             by_id[a][column] = f["path"]
 
 
-def _tasks(executor, fn, items, *args, key, desc: str, progress: bool):
+def _tasks(executor, fn, items, *args, key, desc: str, progress: bool, unit: str = "asset"):
     """Run ``fn`` over items with a progress bar (done, failed, rate, ETA); yield (item, result)."""
     failed = 0
-    with tqdm(total=len(items), desc=desc, unit="asset", dynamic_ncols=True, disable=not progress or not items) as bar:
+    with tqdm(total=len(items), desc=desc, unit=unit, dynamic_ncols=True, disable=not progress or not items) as bar:
         for item, result in executor.map_unordered(fn, items, *args, key=key):
             failed += isinstance(result, TaskDied) or (isinstance(result, dict) and result.get("status") == "failed")
             bar.update(1)
@@ -270,7 +270,7 @@ def _pack(executor, records, stage, out_dir, folder, prefix, size_of, target, ro
                      "asset_ids": [records[i]["asset_id"] for i in group], "previous": previous.get(rel)})
     done = {}
     for job, info in _tasks(executor, pack_task, jobs, stage, row_group, key=lambda j: f"{config_hash(j)}",
-                            desc=f"pack {folder}", progress=progress):
+                            desc=f"pack {folder}", progress=progress, unit="file"):
         if isinstance(info, TaskDied):
             raise RuntimeError(f"packing {job['path']} failed: {info.reason}")
         done[job["path"]] = {**info, "_asset_ids": job["asset_ids"]}
