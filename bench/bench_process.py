@@ -34,7 +34,7 @@ if str(ROOT) not in sys.path:
 from pipeline import labels, vdf  # noqa: E402
 from pipeline.process import process_asset  # noqa: E402
 
-DEFAULT_MESH = "/work/shared/corpus/obj/c3d_nefertiti.obj"
+DEFAULT_MESH = str(Path(__file__).resolve().parents[2] / "shared" / "corpus" / "obj" / "c3d_nefertiti.obj")
 
 
 def normalized(vertices, faces):

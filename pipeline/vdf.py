@@ -129,6 +129,18 @@ def _bytes_less(b, i, j):
     return False
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _sort3(vbytes, a, b, c):
+    """Vertex ids a, b, c ordered by memcmp of their bytes (insertion sort; stable for equal bytes)."""
+    if _bytes_less(vbytes, b, a):
+        a, b = b, a
+    if _bytes_less(vbytes, c, b):
+        b, c = c, b
+        if _bytes_less(vbytes, b, a):
+            a, b = b, a
+    return a, b, c
+
+
 @numba.njit(cache=True, nogil=True)
 def _sorted_corners(vbytes, faces):
     """(M, 3) int64 vertex ids of each face ordered by memcmp of the vertices' float32 bytes.
@@ -138,13 +150,7 @@ def _sorted_corners(vbytes, faces):
     m = faces.shape[0]
     out = np.empty((m, 3), np.int64)
     for f in range(m):
-        a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
-        if _bytes_less(vbytes, b, a):
-            a, b = b, a
-        if _bytes_less(vbytes, c, b):
-            b, c = c, b
-            if _bytes_less(vbytes, b, a):
-                a, b = b, a
+        a, b, c = _sort3(vbytes, faces[f, 0], faces[f, 1], faces[f, 2])
         out[f, 0] = a
         out[f, 1] = b
         out[f, 2] = c
@@ -428,13 +434,7 @@ def _gather_features_sorted(vertices, vbytes, points, face_index, faces, out):
                 nx, ny, nz = np.float32(gx / s), np.float32(gy / s), np.float32(gz / s)
             else:
                 nx = ny = nz = np.float32(0.0)
-            if _bytes_less(vbytes, b, a):
-                a, b = b, a
-            if _bytes_less(vbytes, c, b):
-                b, c = c, b
-                if _bytes_less(vbytes, b, a):
-                    a, b = b, a
-            c0, c1, c2 = a, b, c
+            c0, c1, c2 = _sort3(vbytes, a, b, c)
         px, py, pz = points[p, 0], points[p, 1], points[p, 2]
         out[p, 0] = px
         out[p, 1] = py

@@ -41,3 +41,14 @@ def tetrahedron():
     v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], dtype=np.float64)
     f = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
     return v, f
+
+
+def load_normalized(path):
+    """(vertices (N,3) float32 centred, max extent 1; faces (M,3) int64) via trimesh (duplicates welded)."""
+    import trimesh
+
+    m = trimesh.load(path, force="mesh")
+    v = np.asarray(m.vertices, dtype=np.float64)
+    lo, hi = v.min(0), v.max(0)
+    v = ((v - (lo + hi) / 2) / (hi - lo).max()).astype(np.float32)
+    return np.ascontiguousarray(v), np.ascontiguousarray(m.faces, dtype=np.int64)

@@ -4,25 +4,17 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import trimesh
 
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 from pipeline import labels, vdf  # noqa: E402
+from conftest import SHARED_CORPUS, load_normalized
 
-CORPUS = Path("/work/shared/corpus")
+CORPUS = SHARED_CORPUS
 R, L = 128, 3
 F = R << L
-
-
-def load_normalized(path):
-    m = trimesh.load(path, force="mesh")
-    v = np.asarray(m.vertices, dtype=np.float64)
-    lo, hi = v.min(0), v.max(0)
-    v = ((v - (lo + hi) / 2) / (hi - lo).max()).astype(np.float32)
-    return np.ascontiguousarray(v), np.ascontiguousarray(m.faces, dtype=np.int64)
 
 
 @pytest.fixture(scope="module", params=["obj/c3d_teapot.obj", "ply/pcu_bunny_duplicates.ply", "stl/trimesh_soup.stl"])

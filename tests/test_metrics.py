@@ -1,7 +1,8 @@
-from pathlib import Path
 
 import numpy as np
 import pytest
+
+from conftest import SHARED_CORPUS
 
 from pipeline.metrics import (
     face_keys,
@@ -11,7 +12,7 @@ from pipeline.metrics import (
     sample_for_metrics,
 )
 
-BUNNY = Path("/work/shared/corpus/ply/pcu_bunny_duplicates.ply")
+BUNNY = SHARED_CORPUS / "ply/pcu_bunny_duplicates.ply"
 
 
 def grid_plane(k=8):

@@ -1,8 +1,9 @@
 import itertools
-from pathlib import Path
 
 import numpy as np
 import pytest
+
+from conftest import SHARED_CORPUS
 
 from pipeline.metrics import face_sets_metrics
 from pipeline.reconstruct import (
@@ -12,7 +13,7 @@ from pipeline.reconstruct import (
     voxel_centers,
 )
 
-CORPUS = Path("/work/shared/corpus")
+CORPUS = SHARED_CORPUS
 REAL_MESHES = [CORPUS / "obj/c3d_teapot.obj", CORPUS / "ply/pcu_bunny_duplicates.ply"]
 
 

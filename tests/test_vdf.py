@@ -5,7 +5,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import trimesh
 from scipy import stats
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -13,20 +12,12 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 from pipeline import vdf  # noqa: E402
+from conftest import SHARED_CORPUS, load_normalized
 
-CORPUS = Path("/work/shared/corpus")
+CORPUS = SHARED_CORPUS
 TEAPOT = CORPUS / "obj/c3d_teapot.obj"
 BUNNY = CORPUS / "ply/pcu_bunny_duplicates.ply"
 SOUP = CORPUS / "stl/trimesh_soup.stl"
-
-
-def load_normalized(path):
-    """(vertices (N,3) float32 centred, max extent 1; faces (M,3) int64), duplicates welded."""
-    m = trimesh.load(path, force="mesh")
-    v = np.asarray(m.vertices, dtype=np.float64)
-    lo, hi = v.min(0), v.max(0)
-    v = ((v - (lo + hi) / 2) / (hi - lo).max()).astype(np.float32)
-    return np.ascontiguousarray(v), np.ascontiguousarray(m.faces, dtype=np.int64)
 
 
 @pytest.fixture(scope="module")
