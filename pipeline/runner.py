@@ -310,6 +310,23 @@ def code_version() -> str:
     return f"{v}+g{sha}" if sha else v
 
 
+CONTENT_LIBRARIES = ("numpy", "numba", "pyarrow", "trimesh", "DracoPy", "pymeshlab", "manifold3d")
+
+
+def library_versions() -> dict:
+    """Versions of the libraries that decide the bytes written (numpy's sampling streams, Parquet
+    encoding, parsers): the same code and these versions give the same files."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {}
+    for name in CONTENT_LIBRARIES:
+        try:
+            out[name] = version(name)
+        except PackageNotFoundError:
+            out[name] = None
+    return out
+
+
 def _manifest(records: list[dict], files: dict, config: RunConfig) -> dict:
     counts = Counter(r["status"] for r in records)
     shards = files.get("shards", [])
@@ -317,6 +334,7 @@ def _manifest(records: list[dict], files: dict, config: RunConfig) -> dict:
         "format": "lato-dataset",
         "schema_version": fmt.SCHEMA_VERSION,
         "code_version": code_version(),
+        "libraries": library_versions(),
         "config": config.to_dict(),
         "config_hash": config.content_hash(),
         "assets_file": dataset.ASSETS_FILE,
