@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import os
 
-import numpy as np
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
@@ -39,13 +38,14 @@ def read_assets(out_dir: str) -> list[dict]:
     return table.to_pylist()
 
 
-def read_mesh(out_dir: str, asset_id: str, mesh_file: str) -> tuple[np.ndarray, np.ndarray]:
-    """(vertices (N,3) float32, faces (M,3) int32) of one asset from its meshes/ file."""
-    path = os.path.join(out_dir, mesh_file)
+def read_row(out_dir: str, rel_path: str, asset_id: str, schema) -> dict:
+    """The one row of ``asset_id`` in a meshes/ or shards/ file, schema-checked."""
+    path = os.path.join(out_dir, rel_path)
     table = pq.read_table(path, filters=pc.field("asset_id") == asset_id)
+    fmt.check_schema(table.schema, schema, path)
     if table.num_rows != 1:
         raise KeyError(f"{path} holds {table.num_rows} rows for asset {asset_id} (expected 1)")
-    return fmt.decode_mesh_row(table.to_pylist()[0])
+    return table.to_pylist()[0]
 
 
 def find_asset(records: list[dict], asset_id: str) -> dict:

@@ -594,6 +594,14 @@ def _segment_cells(g0, g1, res, start_cell, end_cell):
     return abs(end_cell[0] - start_cell[0]) + abs(end_cell[1] - start_cell[1]) + abs(end_cell[2] - start_cell[2]) + 1
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _grid_ends(vertices, edges, e, rs, g0, g1):
+    """Edge e's end points in grid units of resolution rs (float64)."""
+    for a in range(3):
+        g0[a] = (np.float64(vertices[edges[e, 0], a]) + 0.5) * rs
+        g1[a] = (np.float64(vertices[edges[e, 1], a]) + 0.5) * rs
+
+
 @numba.njit(cache=True, nogil=True)
 def _dda_keys(vertices, edges, res, offsets, keys):
     """Amanatides-Woo traversal of every segment in grid units; writes linear keys of the visited voxels.
@@ -608,9 +616,7 @@ def _dda_keys(vertices, edges, res, offsets, keys):
     end = np.empty(3, np.int64)
     rs = np.float64(res)
     for e in range(edges.shape[0]):
-        for a in range(3):
-            g0[a] = (np.float64(vertices[edges[e, 0], a]) + 0.5) * rs
-            g1[a] = (np.float64(vertices[edges[e, 1], a]) + 0.5) * rs
+        _grid_ends(vertices, edges, e, rs, g0, g1)
         n = _segment_cells(g0, g1, res, cur, end)
         o = offsets[e]
         keys[o] = (cur[0] * res + cur[1]) * res + cur[2]
@@ -641,9 +647,7 @@ def _dda_counts(vertices, edges, res):
     a1 = np.empty(3, np.int64)
     rs = np.float64(res)
     for e in range(edges.shape[0]):
-        for a in range(3):
-            g0[a] = (np.float64(vertices[edges[e, 0], a]) + 0.5) * rs
-            g1[a] = (np.float64(vertices[edges[e, 1], a]) + 0.5) * rs
+        _grid_ends(vertices, edges, e, rs, g0, g1)
         out[e + 1] = out[e] + _segment_cells(g0, g1, res, a0, a1)
     return out
 

@@ -8,8 +8,8 @@ input order, because "duplicate of the first" needs the global order.
 
 from __future__ import annotations
 
-import hashlib
 import json
+import os
 import time
 from dataclasses import asdict, dataclass
 
@@ -17,7 +17,7 @@ from dataclasses import asdict, dataclass
 from pipeline.clean import CleanMesh, clean_and_normalize, face_areas, geometry_hash
 from pipeline.errors import AssetError
 from pipeline.guard import GuardLimits, run_guarded
-from pipeline.inputs import AssetRef
+from pipeline.inputs import AssetRef, file_digest
 from pipeline.load import load_asset
 from pipeline.topology import topology_stats
 
@@ -85,12 +85,10 @@ def filter_rule(info: dict, config: NormalizeConfig) -> str:
 
 
 def _normalize_work(path: str, config: NormalizeConfig) -> tuple[dict, CleanMesh]:
-    with open(path, "rb") as fh:
-        digest = hashlib.sha256(fh.read()).hexdigest()
-    raw = load_asset(path, max_bytes=config.max_bytes)
-    info = {"format": raw.format, "source_sha256": digest, "n_geometries": raw.n_geometries,
-            "n_instances": raw.n_instances, "skipped_primitives": json.dumps(raw.skipped_primitives, sort_keys=True)}
-    info["source_bytes"] = _size(path)
+    raw = load_asset(path, max_bytes=config.max_bytes)  # the size guard runs before any read
+    info = {"format": raw.format, "source_sha256": file_digest(path), "source_bytes": os.path.getsize(path),
+            "n_geometries": raw.n_geometries, "n_instances": raw.n_instances,
+            "skipped_primitives": json.dumps(raw.skipped_primitives, sort_keys=True)}
     if len(raw.faces) > 4 * config.max_faces:  # far over the limit: skip the expensive steps
         info.update(raw_vertices=len(raw.vertices), raw_faces=len(raw.faces), n_faces=len(raw.faces),
                     n_vertices=len(raw.vertices))
@@ -105,12 +103,6 @@ def _normalize_work(path: str, config: NormalizeConfig) -> tuple[dict, CleanMesh
     info["scale"] = mesh.scale
     info["geometry_hash"] = geometry_hash(mesh.vertices, mesh.faces)
     return info, mesh
-
-
-def _size(path: str) -> int:
-    import os
-
-    return os.path.getsize(path)
 
 
 def mark_duplicates(records: list[dict]) -> None:

@@ -28,10 +28,10 @@ from pipeline import dataset
 from pipeline import format as fmt
 from pipeline.executors import LocalExecutor, TaskDied
 from pipeline.guard import run_guarded
-from pipeline.inputs import AssetRef, expand_inputs
+from pipeline.inputs import AssetRef, expand_inputs, file_digest
 from pipeline.normalize import NormalizeConfig, mark_duplicates, normalize_asset, preload
 from pipeline.process import SampleConfig, warm_up
-from pipeline.workdir import StageDir, config_hash
+from pipeline.workdir import StageDir, config_hash, write_json_atomic
 
 MANIFEST_FILE = "manifest.json"
 RUN_INFO_FILE = "run.json"
@@ -134,23 +134,15 @@ def pack_task(job: dict, stage: StageDir, row_group: int) -> dict:
     members = job["asset_ids"]
     previous = job.get("previous")
     if previous and os.path.exists(path) and previous.get("members") == _members_hash(members):
-        if _sha256(path) == previous.get("sha256"):
+        if file_digest(path) == previous.get("sha256"):
             return previous
     tables = [stage.read_piece(a) for a in members]
     table = pa.concat_tables(tables).replace_schema_metadata(stage.schema.metadata)
     fmt.write_table_atomic(table, path, row_group_size=row_group)
     meta = pq.ParquetFile(path).metadata
     return {"path": job["path"], "rows": meta.num_rows, "row_groups": meta.num_row_groups,
-            "bytes": os.path.getsize(path), "sha256": _sha256(path), "members": _members_hash(members),
+            "bytes": os.path.getsize(path), "sha256": file_digest(path), "members": _members_hash(members),
             "first_asset": members[0], "last_asset": members[-1]}
-
-
-def _sha256(path: str) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        while chunk := fh.read(1 << 22):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def _members_hash(asset_ids: list[str]) -> str:
@@ -193,12 +185,13 @@ def run(inputs: list[str], out_dir: str, config: RunConfig, executor=None, *, re
 
     _write_assets(out_dir, records)
     manifest = _manifest(records, files, config)
-    _write_json_atomic(os.path.join(out_dir, MANIFEST_FILE), manifest)
+    write_json_atomic(os.path.join(out_dir, MANIFEST_FILE), manifest, indent=2)
     _remove_unlisted(out_dir, files)
     wall = time.perf_counter() - started
     summary = _summary(records, out_dir, files, wall, executor)
     summary.timing.update(ran)
-    _write_json_atomic(os.path.join(out_dir, RUN_INFO_FILE), {"summary": summary.timing, "dashboard": executor.dashboard})
+    write_json_atomic(os.path.join(out_dir, RUN_INFO_FILE), {"summary": summary.timing, "dashboard": executor.dashboard},
+                      indent=2)
     return summary
 
 
@@ -348,14 +341,6 @@ def _manifest(records: list[dict], files: dict, config: RunConfig) -> dict:
             "mesh_files": len(files["meshes"]), "mesh_bytes": sum(f["bytes"] for f in files["meshes"]),
         },
     }
-
-
-def _write_json_atomic(path: str, value) -> None:
-    tmp = f"{path}.tmp"
-    with open(tmp, "w") as fh:
-        json.dump(value, fh, indent=2, sort_keys=True)
-        fh.write("\n")
-    os.replace(tmp, path)
 
 
 def _remove_temporaries(out_dir: str) -> None:

@@ -8,7 +8,8 @@ import os
 import pyarrow.parquet as pq
 
 from pipeline import format as fmt
-from pipeline.runner import MANIFEST_FILE, _sha256
+from pipeline.inputs import file_digest
+from pipeline.runner import MANIFEST_FILE
 
 _SCHEMAS = {"meshes": fmt.MESHES_SCHEMA, "shards": fmt.SHARD_SCHEMA}
 
@@ -43,7 +44,7 @@ def _check_file(out_dir: str, entry: dict, schema) -> list[str]:
         return [f"{path}: missing"]
     if os.path.getsize(path) != entry["bytes"]:
         return [f"{path}: {os.path.getsize(path)} bytes, manifest says {entry['bytes']}"]
-    if _sha256(path) != entry["sha256"]:
+    if file_digest(path) != entry["sha256"]:
         return [f"{path}: sha256 differs from the manifest (corrupted or rewritten)"]
     try:
         meta = pq.ParquetFile(path)

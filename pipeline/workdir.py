@@ -46,10 +46,6 @@ class StageDir:
     def done(self, asset_id: str) -> bool:
         return os.path.exists(self._record_path(asset_id))
 
-    def committed_ids(self) -> set[str]:
-        names = os.listdir(os.path.join(self.root, "records"))
-        return {_unsafe(n[:-5]) for n in names if n.endswith(".json")}
-
     def read_record(self, asset_id: str) -> dict:
         with open(self._record_path(asset_id)) as fh:
             return json.load(fh)
@@ -59,25 +55,21 @@ class StageDir:
         if row is not None:
             table = fmt.table_from_rows([row], self.schema)
             fmt.write_table_atomic(table, self.piece_path(asset_id), codec="none")  # temporary: speed over size
-        _write_json_atomic(self._record_path(asset_id), record)
+        write_json_atomic(self._record_path(asset_id), record)
 
     def read_piece(self, asset_id: str) -> pa.Table:
         return pq.read_table(self.piece_path(asset_id), schema=self.schema)
 
 
-def _write_json_atomic(path: str, value: dict) -> None:
+def write_json_atomic(path: str, value: dict, indent: int | None = None) -> None:
+    """Write JSON (sorted keys, so the bytes are deterministic) under a temporary name, then rename."""
     tmp = f"{path}.tmp-{uuid.uuid4().hex[:8]}"
     with open(tmp, "w") as fh:
-        json.dump(value, fh, sort_keys=True)
+        json.dump(value, fh, indent=indent, sort_keys=True)
+        fh.write("\n")
     os.replace(tmp, path)
 
 
 def _safe(asset_id: str) -> str:
     """A file name for any id (uids may hold '/'): percent-escape what a path cannot hold."""
     return "".join(c if c.isalnum() or c in "-_." else f"%{ord(c):02X}" for c in asset_id)
-
-
-def _unsafe(name: str) -> str:
-    from urllib.parse import unquote
-
-    return unquote(name)
