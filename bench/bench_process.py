@@ -31,7 +31,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from pipeline import labels, vdf  # noqa: E402
+from pipeline.geometry import labels, vdf  # noqa: E402
 from pipeline.process import process_asset  # noqa: E402
 
 DEFAULT_MESH = str(Path(__file__).resolve().parents[2] / "shared" / "corpus" / "obj" / "c3d_nefertiti.obj")

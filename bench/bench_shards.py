@@ -19,16 +19,16 @@ import tempfile
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
 
-from pipeline.executors import DaskExecutor  # noqa: E402
-from pipeline.normalize import NormalizeConfig  # noqa: E402
-from pipeline.process import SampleConfig  # noqa: E402
-from pipeline.runner import RunConfig, run  # noqa: E402
+from pipeline.run.executors import DaskExecutor  # noqa: E402
+from pipeline.run.normalize import NormalizeConfig, preload  # noqa: E402
+from pipeline.format.codec import SampleConfig  # noqa: E402
+from pipeline.run.runner import RunConfig, run  # noqa: E402
 
 MANIFEST = os.path.join(REPO, "manifests", "sample_corpus.jsonl")
 
 
 def one_run(workers: int, config: RunConfig) -> dict:
-    executor = DaskExecutor(n_workers=workers)
+    executor = DaskExecutor(n_workers=workers, worker_setup=preload)
     try:
         # warm the workers (imports, numba kernels) on a throwaway run, as a long job would be
         warm = tempfile.mkdtemp(prefix="lato-bench-warm-")

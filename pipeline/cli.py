@@ -23,7 +23,7 @@ def _add_normalize_options(p: argparse.ArgumentParser) -> None:
 
 
 def normalize_config(args):
-    from pipeline.normalize import NormalizeConfig
+    from pipeline.run.normalize import NormalizeConfig
 
     return NormalizeConfig(min_faces=args.min_faces, max_faces=args.max_faces, max_components=args.max_components,
                            max_bytes=args.max_bytes, timeout_s=args.timeout, max_memory_gb=args.max_memory_gb,
@@ -43,16 +43,16 @@ def _add_run_options(p: argparse.ArgumentParser, default_workers: int | None) ->
 
 
 def _run(args, sample) -> int:
-    from pipeline.executors import make_executor
-    from pipeline.runner import RunConfig, run
-
-    from pipeline.inputs import InputError
+    from pipeline.io.inputs import InputError
+    from pipeline.run.executors import make_executor
+    from pipeline.run.normalize import preload
+    from pipeline.run.runner import RunConfig, run
 
     missing = [i for i in args.inputs if not os.path.exists(i)]
     if missing:  # before a cluster is started for nothing
         raise InputError(f"input {missing[0]!r} does not exist (expected a mesh file, a folder or a manifest)")
     config = RunConfig(normalize=normalize_config(args), sample=sample, shard_bytes=args.shard_bytes)
-    executor = make_executor(args.workers, args.scheduler)
+    executor = make_executor(args.workers, args.scheduler, worker_setup=preload)
     try:
         if executor.dashboard:
             print(f"dask dashboard: {executor.dashboard}", flush=True)
@@ -68,7 +68,7 @@ def cmd_normalize(args) -> int:
 
 
 def cmd_shards(args) -> int:
-    from pipeline.process import SampleConfig
+    from pipeline.format.codec import SampleConfig
 
     sample = SampleConfig(n_points=args.points, seed=args.seed, base_resolution=args.resolution, levels=args.levels,
                           edge_fraction=args.edge_fraction, edge_voxels=args.edge_voxels)
@@ -76,7 +76,7 @@ def cmd_shards(args) -> int:
 
 
 def cmd_verify(args) -> int:
-    from pipeline.verify import verify
+    from pipeline.format.verify import verify
 
     problems = verify(args.dir)
     for p in problems:
@@ -90,7 +90,7 @@ def _exit_code(n_failed: int, max_failed: int) -> int:
 
 
 def cmd_show(args) -> int:
-    from pipeline.show import show_asset
+    from pipeline.format.show import show_asset
 
     arrays = show_asset(args.dir, args.asset_id, args.npz)
     for key, value in arrays.items():
@@ -100,7 +100,7 @@ def cmd_show(args) -> int:
 
 
 def cmd_oracle(args) -> int:
-    from pipeline.oracle import format_table, run_oracle
+    from pipeline.eval.oracle import format_table, run_oracle
 
     results, summary = run_oracle(args.dir, args.json, n_points=args.points)
     print(format_table(results, summary))
@@ -110,7 +110,7 @@ def cmd_oracle(args) -> int:
 
 
 def cmd_format(args) -> int:
-    from pipeline.format import SCHEMA_VERSION, format_doc
+    from pipeline.format.schema import SCHEMA_VERSION, format_doc
 
     print(f"schema_version {SCHEMA_VERSION}\n")
     print(format_doc())
@@ -175,7 +175,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from pipeline.inputs import InputError
+    from pipeline.io.inputs import InputError
 
     args = build_parser().parse_args(argv)
     try:

@@ -4,7 +4,7 @@ import re
 
 from conftest import REPO
 from pipeline.cli import build_parser
-from pipeline.format import format_doc
+from pipeline.format.schema import format_doc
 
 
 def test_readme_format_section_is_the_spec():

@@ -7,9 +7,8 @@ import os
 
 import pyarrow.parquet as pq
 
-from pipeline import format as fmt
-from pipeline.inputs import file_digest
-from pipeline.runner import MANIFEST_FILE
+from pipeline.format import schema as fmt
+from pipeline.format.layout import ASSETS_FILE, MANIFEST_FILE, file_digest
 
 _SCHEMAS = {"meshes": fmt.MESHES_SCHEMA, "shards": fmt.SHARD_SCHEMA}
 
@@ -30,7 +29,7 @@ def verify(out_dir: str) -> list[str]:
     for kind, entries in manifest.get("files", {}).items():
         for entry in entries:
             problems += _check_file(out_dir, entry, _SCHEMAS[kind])
-    assets = os.path.join(out_dir, manifest.get("assets_file", "assets.parquet"))
+    assets = os.path.join(out_dir, manifest.get("assets_file", ASSETS_FILE))
     try:
         fmt.check_schema(pq.read_schema(assets), fmt.ASSETS_SCHEMA, assets)
     except (OSError, ValueError) as err:

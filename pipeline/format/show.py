@@ -4,20 +4,20 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline import dataset
-from pipeline import format as fmt
+from pipeline.format import layout
+from pipeline.format import schema as fmt
 
 
 def asset_arrays(out_dir: str, asset_id: str) -> dict[str, np.ndarray]:
     """Every array the dataset holds for ``asset_id``, decoded (see README for the keys)."""
-    rec = dataset.find_asset(dataset.read_assets(out_dir), asset_id)
+    rec = layout.find_asset(layout.read_assets(out_dir), asset_id)
     if rec["status"] != "ok":
         raise ValueError(f"asset {asset_id} has status {rec['status']!r}: {rec['reason']}")
     if rec.get("shard_file"):
-        from pipeline.process import decode_row
+        from pipeline.format.codec import decode_row
 
-        return decode_row(dataset.read_row(out_dir, rec["shard_file"], asset_id, fmt.SHARD_SCHEMA))
-    vertices, faces = fmt.decode_mesh_row(dataset.read_row(out_dir, rec["mesh_file"], asset_id, fmt.MESHES_SCHEMA))
+        return decode_row(layout.read_row(out_dir, rec["shard_file"], asset_id, fmt.SHARD_SCHEMA))
+    vertices, faces = fmt.decode_mesh_row(layout.read_row(out_dir, rec["mesh_file"], asset_id, fmt.MESHES_SCHEMA))
     return {"vertices": np.array(vertices), "faces": np.array(faces)}
 
 

@@ -13,10 +13,10 @@ from scipy.spatial import cKDTree
 
 from conftest import SAMPLE_CORPUS, SAMPLE_MANIFEST, tetrahedron, write_obj, write_off
 from pipeline.cli import main
-from pipeline.clean import clean_and_normalize
-from pipeline.inputs import expand_inputs
-from pipeline.load import load_asset
-from pipeline.normalize import NormalizeConfig, normalize_asset, preload
+from pipeline.geometry.clean import clean_and_normalize
+from pipeline.io.inputs import expand_inputs
+from pipeline.io.load import load_asset
+from pipeline.run.normalize import NormalizeConfig, normalize_asset, preload
 
 preload()
 BIG = 1 << 30

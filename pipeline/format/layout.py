@@ -1,20 +1,32 @@
-"""Reading and writing a dataset folder's tables (``assets.parquet``, ``meshes/``).
+"""A dataset folder: every file and folder name, defined once, and the readers of its tables.
 
-The folder layout and the columns are specified in ``pipeline.format``; this module only moves
-rows between numpy/dicts and those files.
+    DIR/manifest.json      the index (written last, atomically): config, files, checksums, totals
+    DIR/assets.parquet     one row per input asset, whatever happened to it
+    DIR/meshes/*.parquet   the cleaned, normalized meshes
+    DIR/shards/*.parquet   one row per ok asset: mesh, quantized VDF samples, labels
+    DIR/run.json           timings of the last run (not part of the dataset)
+    DIR/_work/             the runner's resumable per-stage work (not part of the dataset)
+
+The columns are specified in ``pipeline.format.schema``; this module only moves rows between
+dicts and those files.
 """
 
 from __future__ import annotations
 
+import hashlib
 import os
 
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from pipeline import format as fmt
+from pipeline.format import schema as fmt
 
+MANIFEST_FILE = "manifest.json"
 ASSETS_FILE = "assets.parquet"
 MESHES_DIR = "meshes"
+SHARDS_DIR = "shards"
+RUN_INFO_FILE = "run.json"
+WORK_DIR = "_work"
 MESH_ROW_GROUP = 16
 
 
@@ -55,3 +67,15 @@ def find_asset(records: list[dict], asset_id: str) -> dict:
     close = [r["asset_id"] for r in records if r["asset_id"].startswith(asset_id[:6])][:5]
     hint = f"; ids starting alike: {close}" if close else ""
     raise KeyError(f"asset {asset_id!r} is not in this dataset{hint}")
+
+
+_HASH_CHUNK = 1 << 20
+
+
+def file_digest(path: str) -> str:
+    """Hex sha256 of a file's bytes, read in 1 MiB chunks."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while chunk := fh.read(_HASH_CHUNK):
+            h.update(chunk)
+    return h.hexdigest()

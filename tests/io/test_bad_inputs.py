@@ -12,9 +12,9 @@ import pytest
 from conftest import SAMPLE_CORPUS, tetrahedron, write_obj, write_off
 from pipeline.cli import EXIT_ASSETS_FAILED, main
 from pipeline.errors import AssetError
-from pipeline.guard import GuardLimits, run_guarded
-from pipeline.inputs import expand_inputs
-from pipeline.normalize import NormalizeConfig, normalize_asset, preload
+from pipeline.run.guard import GuardLimits, run_guarded
+from pipeline.io.inputs import expand_inputs
+from pipeline.run.normalize import NormalizeConfig, normalize_asset, preload
 
 preload()
 
@@ -198,7 +198,7 @@ def test_guard_memory_limit():
 
 
 def test_hanging_asset_fails_alone(monkeypatch, tmp_path):
-    import pipeline.normalize as normalize
+    import pipeline.run.normalize as normalize
 
     monkeypatch.setattr(normalize, "load_asset", _hang)  # forked children inherit the patch
     record, _ = run_one(SAMPLE_CORPUS / "obj/trimesh_negative_indices.obj", timeout_s=1)

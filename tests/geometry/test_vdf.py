@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 from scipy import stats
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from pipeline import vdf  # noqa: E402
+from pipeline.geometry import vdf  # noqa: E402
 from conftest import SHARED_CORPUS, load_normalized
 
 CORPUS = SHARED_CORPUS
@@ -277,7 +277,7 @@ def test_determinism(teapot, tmp_path):
     np.save(tmp_path / "v.npy", v)
     np.save(tmp_path / "f.npy", f)
     code = (
-        "import sys, hashlib, numpy as np; sys.path.insert(0, %r); from pipeline import vdf; "
+        "import sys, hashlib, numpy as np; sys.path.insert(0, %r); from pipeline.geometry import vdf; "
         "v = np.load(%r); f = np.load(%r); "
         "s = vdf.sample_surface(v, f, 20000, 'asset-1', 5); "
         "print(hashlib.sha256(s.counts.tobytes() + s.bary.tobytes() + s.edge_counts.tobytes() + s.edge_t.tobytes()).hexdigest())"

@@ -17,9 +17,9 @@ import uuid
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from pipeline import format as fmt
+from pipeline.format import layout
+from pipeline.format import schema as fmt
 
-WORK_DIR = "_work"
 
 
 def config_hash(config: dict) -> str:
@@ -32,7 +32,7 @@ class StageDir:
     """One stage's committed pieces and records: ``DIR/_work/<stage>-<hash>/``."""
 
     def __init__(self, out_dir: str, stage: str, config: dict, schema: pa.Schema):
-        self.root = os.path.join(out_dir, WORK_DIR, f"{stage}-{config_hash(config)}")
+        self.root = os.path.join(out_dir, layout.WORK_DIR, f"{stage}-{config_hash(config)}")
         self.schema = schema
         os.makedirs(os.path.join(self.root, "records"), exist_ok=True)
         os.makedirs(os.path.join(self.root, "pieces"), exist_ok=True)

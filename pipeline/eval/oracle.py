@@ -14,11 +14,11 @@ import os
 import numpy as np
 import pyarrow.parquet as pq
 
-from pipeline import dataset
-from pipeline import format as fmt
-from pipeline.labels import vertex_octree
-from pipeline.metrics import face_keys, mesh_distance_metrics
-from pipeline.reconstruct import mesh_from_labels
+from pipeline.format import layout
+from pipeline.format import schema as fmt
+from pipeline.geometry.labels import vertex_octree
+from pipeline.eval.metrics import face_keys, mesh_distance_metrics
+from pipeline.geometry.reconstruct import mesh_from_labels
 
 METRIC_KEYS = ("face_recall", "face_precision", "collision_rate", "cd_l1", "cd_l2", "hd", "nc")
 
@@ -53,7 +53,7 @@ def oracle_row(row: dict, n_points: int = 100_000, seed: int = 0) -> dict:
 
 def run_oracle(out_dir: str, json_path: str | None = None, n_points: int = 100_000) -> tuple[list[dict], dict]:
     """Per-asset metrics for every sampled asset, and their means; optionally one JSON line each."""
-    records = [r for r in dataset.read_assets(out_dir) if r["status"] == "ok" and r.get("shard_file")]
+    records = [r for r in layout.read_assets(out_dir) if r["status"] == "ok" and r.get("shard_file")]
     if not records:
         raise ValueError(f"{out_dir} has no shard rows: run `lato shards` first")
     results = []

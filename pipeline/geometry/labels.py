@@ -23,7 +23,7 @@ from typing import NamedTuple
 import numba
 import numpy as np
 
-from pipeline.arrays import sorted_unique  # noqa: F401  (re-exported: part of this module's API)
+from pipeline.geometry.arrays import sorted_unique  # noqa: F401  (re-exported: part of this module's API)
 
 DEFAULT_BASE_RESOLUTION = 128
 DEFAULT_LEVELS = 3

@@ -24,18 +24,16 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from tqdm import tqdm
 
-from pipeline import dataset
-from pipeline import format as fmt
-from pipeline.executors import LocalExecutor, TaskDied
-from pipeline.guard import run_guarded
-from pipeline.inputs import AssetRef, expand_inputs, file_digest
-from pipeline.normalize import NormalizeConfig, mark_duplicates, normalize_asset, preload
-from pipeline.process import SampleConfig, warm_up
-from pipeline.workdir import StageDir, config_hash, write_json_atomic
+from pipeline.format import layout
+from pipeline.format import schema as fmt
+from pipeline.run.executors import LocalExecutor, TaskDied
+from pipeline.run.guard import run_guarded
+from pipeline.format.layout import file_digest
+from pipeline.io.inputs import AssetRef, expand_inputs
+from pipeline.run.normalize import NormalizeConfig, mark_duplicates, normalize_asset, preload
+from pipeline.format.codec import SampleConfig, warm_up
+from pipeline.run.workdir import StageDir, config_hash, write_json_atomic
 
-MANIFEST_FILE = "manifest.json"
-RUN_INFO_FILE = "run.json"
-SHARDS_DIR = "shards"
 REF_FIELDS = ("asset_id", "source", "path", "license", "uid", "input_index")
 _GUARD_FIELDS = ("timeout_s", "max_memory_gb", "isolate")  # decide failures of bad assets, not content
 
@@ -110,7 +108,7 @@ def sample_task(asset_id: str, meshes: StageDir, stage: StageDir, config: Sample
     Arrow's allocator and thread pool are not safe to use in a child forked from a threaded process.
     """
     from pipeline.errors import AssetError
-    from pipeline.process import row_stats, sample_row
+    from pipeline.format.codec import row_stats, sample_row
 
     preload()
     warm_up()
@@ -174,9 +172,9 @@ def run(inputs: list[str], out_dir: str, config: RunConfig, executor=None, *, re
     mark_duplicates(records)
     ok = [r for r in records if r["status"] == "ok"]
 
-    files = {"meshes": _pack(executor, ok, norm_stage, out_dir, dataset.MESHES_DIR, "meshes",
+    files = {"meshes": _pack(executor, ok, norm_stage, out_dir, layout.MESHES_DIR, "meshes",
                              lambda r: 12 * (r["n_vertices"] + r["n_faces"]), config.shard_bytes,
-                             dataset.MESH_ROW_GROUP, progress)}
+                             layout.MESH_ROW_GROUP, progress)}
     _assign(ok, files["meshes"], "mesh_file")
 
     if config.sample is not None:
@@ -185,12 +183,12 @@ def run(inputs: list[str], out_dir: str, config: RunConfig, executor=None, *, re
 
     _write_assets(out_dir, records)
     manifest = _manifest(records, files, config)
-    write_json_atomic(os.path.join(out_dir, MANIFEST_FILE), manifest, indent=2)
+    write_json_atomic(os.path.join(out_dir, layout.MANIFEST_FILE), manifest, indent=2)
     _remove_unlisted(out_dir, files)
     wall = time.perf_counter() - started
     summary = _summary(records, out_dir, files, wall, executor)
     summary.timing.update(ran)
-    write_json_atomic(os.path.join(out_dir, RUN_INFO_FILE), {"summary": summary.timing, "dashboard": executor.dashboard},
+    write_json_atomic(os.path.join(out_dir, layout.RUN_INFO_FILE), {"summary": summary.timing, "dashboard": executor.dashboard},
                       indent=2)
     return summary
 
@@ -215,7 +213,7 @@ def _run_sample(executor, records, norm_stage, out_dir, config: RunConfig, retry
             r["status"], r["reason"] = "failed", rec["reason"]
         r.update({k: v for k, v in rec.items() if k not in ("status", "reason")})
     sampled = [r for r in ok if r["status"] == "ok"]
-    shards = _pack(executor, sampled, stage, out_dir, SHARDS_DIR, "shard", lambda r: r["row_bytes"],
+    shards = _pack(executor, sampled, stage, out_dir, layout.SHARDS_DIR, "shard", lambda r: r["row_bytes"],
                    config.shard_bytes, fmt.SHARD_ROW_GROUP, progress)
     _assign(sampled, shards, "shard_file")
     return shards, len(todo)
@@ -271,7 +269,7 @@ def _pack(executor, records, stage, out_dir, folder, prefix, size_of, target, ro
 
 
 def _previous_files(out_dir: str) -> dict:
-    path = os.path.join(out_dir, MANIFEST_FILE)
+    path = os.path.join(out_dir, layout.MANIFEST_FILE)
     if not os.path.exists(path):
         return {}
     try:
@@ -283,7 +281,7 @@ def _previous_files(out_dir: str) -> dict:
 
 def _write_assets(out_dir: str, records: list[dict]) -> None:
     rows = [{k: v for k, v in r.items() if k in fmt.ASSETS_SCHEMA.names} for r in records]
-    dataset.write_assets(out_dir, rows)
+    layout.write_assets(out_dir, rows)
 
 
 def code_version() -> str:
@@ -330,7 +328,7 @@ def _manifest(records: list[dict], files: dict, config: RunConfig) -> dict:
         "libraries": library_versions(),
         "config": config.to_dict(),
         "config_hash": config.content_hash(),
-        "assets_file": dataset.ASSETS_FILE,
+        "assets_file": layout.ASSETS_FILE,
         "files": {k: [{kk: vv for kk, vv in f.items() if not kk.startswith("_")} for f in v] for k, v in files.items()},
         "totals": {
             "assets": len(records),
@@ -344,14 +342,14 @@ def _manifest(records: list[dict], files: dict, config: RunConfig) -> dict:
 
 
 def _remove_temporaries(out_dir: str) -> None:
-    for pattern in ("*.tmp*", f"{dataset.MESHES_DIR}/*.tmp-*", f"{SHARDS_DIR}/*.tmp-*"):
+    for pattern in ("*.tmp*", f"{layout.MESHES_DIR}/*.tmp-*", f"{layout.SHARDS_DIR}/*.tmp-*"):
         for p in glob.glob(os.path.join(out_dir, pattern)):
             os.remove(p)
 
 
 def _remove_unlisted(out_dir: str, files: dict) -> None:
     """Delete stale data files a previous run left (e.g. more shards than this run has)."""
-    for folder in (dataset.MESHES_DIR, SHARDS_DIR):
+    for folder in (layout.MESHES_DIR, layout.SHARDS_DIR):
         listed = {f["path"] for group in files.values() for f in group}
         for p in glob.glob(os.path.join(out_dir, folder, "*.parquet")):
             if os.path.relpath(p, out_dir) not in listed:

@@ -95,7 +95,7 @@ MESHES_SCHEMA = pa.schema([pa.field(n, t) for n, t, _ in _MESH_FIELDS], metadata
 
 # ---------------------------------------------------------------------------------------------
 # shards/*.parquet: one row per ok asset: its mesh, its quantized VDF samples, its labels.
-# Features are not stored: ``pipeline.process.decode_row`` recomputes them exactly from these.
+# Features are not stored: ``pipeline.format.codec.decode_row`` recomputes them exactly from these.
 
 _SHARD_FIELDS = _MESH_FIELDS + [
     ("n_points", pa.int64(), "K = n_surface_points + n_edge_points"),

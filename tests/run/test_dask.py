@@ -17,7 +17,7 @@ K = "20000"
 SOME = ["glb/trimesh_nested.glb", "glb/trimesh_CesiumMilkTruck.glb", "obj/trimesh_chair_model24765.obj",
         "ply/pcu_bunny_duplicates.ply", "stl/assimp_Spider_ascii.stl", "broken/broken_assimp_OutOfMemory.off"]
 LATO = [sys.executable, "-m", "pipeline.cli"]
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 def _args(out, *extra, inputs=None):

@@ -5,8 +5,8 @@ import pytest
 
 from conftest import SHARED_CORPUS
 
-from pipeline.metrics import face_sets_metrics
-from pipeline.reconstruct import (
+from pipeline.eval.metrics import face_sets_metrics
+from pipeline.geometry.reconstruct import (
     mesh_from_labels,
     orient_like,
     triangles_from_edges,

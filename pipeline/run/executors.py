@@ -37,9 +37,14 @@ class LocalExecutor:
 
 
 class DaskExecutor:
-    """Dask distributed; ``scheduler`` is an address (tcp://host:port) or None for a LocalCluster."""
+    """Dask distributed; ``scheduler`` is an address (tcp://host:port) or None for a LocalCluster.
 
-    def __init__(self, n_workers: int | None = None, scheduler: str | None = None, window_per_worker: int = 4):
+    ``worker_setup`` (a picklable module-level function) runs once in each worker's main thread
+    before any task, also on workers that join or restart later (see ``_setup_plugin``).
+    """
+
+    def __init__(self, n_workers: int | None = None, scheduler: str | None = None, window_per_worker: int = 4,
+                 worker_setup: Callable[[], None] | None = None):
         from distributed import Client, LocalCluster
 
         self.cluster = None
@@ -51,8 +56,8 @@ class DaskExecutor:
             self.cluster = LocalCluster(n_workers=n_workers or os.cpu_count() or 1, threads_per_worker=1,
                                         processes=True, dashboard_address=":0", silence_logs=logging.ERROR)
             self.client = Client(self.cluster)
-        # before any task: heavy imports in each worker's main thread (see _preload_plugin)
-        self.client.register_plugin(_preload_plugin(), name="lato-preload")
+        if worker_setup is not None:
+            self.client.register_plugin(_setup_plugin(worker_setup), name="lato-worker-setup")
         self.n_workers = max(1, len(self.client.scheduler_info().get("workers", {})))
         self.dashboard = self.client.dashboard_link
         self.window = window_per_worker
@@ -97,28 +102,25 @@ class DaskExecutor:
             self.cluster.close()
 
 
-def _preload_plugin():
-    """A WorkerPlugin that runs ``pipeline.normalize.preload`` in the worker process's main thread.
+def _setup_plugin(setup: Callable[[], None]):
+    """A WorkerPlugin that calls ``setup()`` in the worker process's main thread.
 
-    Tasks run in the worker's executor thread, and whichever thread first imports pymeshlab owns
-    the Qt objects its plugin loader creates (Qt's per-thread data, QThreadData). When the worker
-    closes, that thread exits and Qt frees its QThreadData; at process exit pymeshlab's static
-    PluginManager destructor then decrements the freed block's refcount (a use-after-free that
-    corrupts glibc's free lists: "malloc_consolidate(): unaligned fastbin chunk detected", SIGABRT).
-    Plugin setup runs on the worker's event loop, in the main thread, which lives until exit; the
-    tasks' own ``preload()`` is then a no-op. Also applies to workers that join or restart later.
+    Tasks run in the worker's executor thread. Setup code that must own thread-bound state should
+    run here instead: for example whichever thread first imports pymeshlab owns the Qt objects its
+    plugin loader creates (Qt's per-thread data, QThreadData); when a task thread exits, Qt frees
+    that data and pymeshlab's static destructor at process exit then touches the freed block
+    ("malloc_consolidate(): unaligned fastbin chunk detected", SIGABRT). Plugin setup runs on the
+    worker's event loop, in the main thread, which lives until exit.
     """
     from distributed import WorkerPlugin
 
-    class Preload(WorkerPlugin):
-        name = "lato-preload"
+    class Setup(WorkerPlugin):
+        name = "lato-worker-setup"
 
         def setup(self, worker) -> None:
-            from pipeline.normalize import preload
+            setup()
 
-            preload()
-
-    return Preload()
+    return Setup()
 
 
 def _allowed_failures() -> int:
@@ -130,8 +132,8 @@ def _allowed_failures() -> int:
 _END = object()
 
 
-def make_executor(workers: int | None, scheduler: str | None):
+def make_executor(workers: int | None, scheduler: str | None, worker_setup: Callable[[], None] | None = None):
     """--workers 0 runs in this process; otherwise Dask (LocalCluster or --scheduler)."""
     if scheduler is None and workers == 0:
         return LocalExecutor()
-    return DaskExecutor(n_workers=workers, scheduler=scheduler)
+    return DaskExecutor(n_workers=workers, scheduler=scheduler, worker_setup=worker_setup)

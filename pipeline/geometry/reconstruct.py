@@ -17,9 +17,9 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from pipeline.arrays import sorted_unique
-from pipeline.labels import voxel_centers  # noqa: F401  (the project's one vertex anchor)
-from pipeline.metrics import face_keys
+from pipeline.geometry.arrays import sorted_unique
+from pipeline.geometry.labels import voxel_centers  # noqa: F401  (the project's one vertex anchor)
+from pipeline.eval.metrics import face_keys
 
 
 def _clean_edges(edges: np.ndarray, n_vertices: int) -> np.ndarray:

@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.arrays import sorted_unique
+from pipeline.geometry.arrays import sorted_unique
 from scipy.spatial import cKDTree
 
 _PACK_BITS = 21  # three 21-bit indices fit in a non-negative int64

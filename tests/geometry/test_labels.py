@@ -5,11 +5,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from pipeline import labels, vdf  # noqa: E402
+from pipeline.geometry import labels, vdf  # noqa: E402
 from conftest import SHARED_CORPUS, load_normalized
 
 CORPUS = SHARED_CORPUS

@@ -4,7 +4,7 @@ import pytest
 
 from conftest import SHARED_CORPUS
 
-from pipeline.metrics import (
+from pipeline.eval.metrics import (
     face_keys,
     face_sets_metrics,
     mesh_distance_metrics,

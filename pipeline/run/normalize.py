@@ -14,12 +14,13 @@ import time
 from dataclasses import asdict, dataclass
 
 
-from pipeline.clean import CleanMesh, clean_and_normalize, face_areas, geometry_hash
+from pipeline.geometry.clean import CleanMesh, clean_and_normalize, face_areas, geometry_hash
 from pipeline.errors import AssetError
-from pipeline.guard import GuardLimits, run_guarded
-from pipeline.inputs import AssetRef, file_digest
-from pipeline.load import load_asset
-from pipeline.topology import topology_stats
+from pipeline.run.guard import GuardLimits, run_guarded
+from pipeline.format.layout import file_digest
+from pipeline.io.inputs import AssetRef
+from pipeline.io.load import load_asset
+from pipeline.run.topology import topology_stats
 
 
 @dataclass(frozen=True)

@@ -14,10 +14,10 @@ import json
 import os
 from dataclasses import dataclass
 
-from pipeline.load import MESH_EXTENSIONS
+from pipeline.format.layout import file_digest
+from pipeline.io.load import MESH_EXTENSIONS
 
 MANIFEST_EXTENSIONS = (".jsonl", ".csv", ".parquet")
-_HASH_CHUNK = 1 << 20
 
 
 @dataclass(frozen=True)
@@ -122,10 +122,3 @@ def _to_ref(index: int, row: dict) -> AssetRef:
     return AssetRef(input_index=index, asset_id=asset_id, path=path, source=source, license=row.get("license", ""), uid=uid, error=error)
 
 
-def file_digest(path: str) -> str:
-    """Hex sha256 of a file's bytes."""
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        while chunk := fh.read(_HASH_CHUNK):
-            h.update(chunk)
-    return h.hexdigest()

@@ -21,7 +21,7 @@ from urllib.parse import unquote, urlparse
 import numpy as np
 
 from pipeline.errors import AssetError
-from pipeline.readers import read_obj, read_off
+from pipeline.io.readers import read_obj, read_off
 
 SUPPORTED_FORMATS = ("glb", "gltf", "obj", "ply", "stl", "off")
 MESH_EXTENSIONS = tuple("." + f for f in SUPPORTED_FORMATS)

@@ -39,8 +39,8 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from pipeline.arrays import sorted_unique
-from pipeline.labels import unique_edges
+from pipeline.geometry.arrays import sorted_unique
+from pipeline.geometry.labels import unique_edges
 
 DEFAULT_N_POINTS = 819_200
 BARY_BITS = 20

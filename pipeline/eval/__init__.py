@@ -1,0 +1,1 @@
+"""Evaluation: the mesh metrics (one definition each) and the labels-only oracle."""

@@ -1,0 +1,1 @@
+"""Pure computation on mesh arrays: cleaning, VDF sampling, labels, reconstruction (numpy/numba/scipy)."""

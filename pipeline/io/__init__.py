@@ -1,0 +1,1 @@
+"""Reading asset files and expanding inputs (trimesh, DracoPy, our tolerant OBJ/OFF readers)."""

@@ -1,0 +1,1 @@
+"""Orchestration: the normalize and sample stages, the resumable runner, executors (Dask), guards."""
