@@ -1,0 +1,5 @@
+"""LATO models in pure PyTorch: sparse tensors and ops (``sparse``), the T-Voxel VAE and flows
+(``models``), training utilities and loops (``train``), configs as data (``configs``).
+
+Imports the loader and the format, never the preprocessing stack (dask, pymeshlab, manifold3d, trimesh).
+"""

@@ -1,0 +1,1 @@
+"""Training loops (``vae``) and the utilities they share (``common``)."""
