@@ -1,0 +1,85 @@
+"""Rectified-flow matching as TRELLIS trains it (paper Sec. 3.3).
+
+The path runs from data at t = 0 to noise at t = 1::
+
+    x_t = (1 - t) * x0 + (sigma + (1 - sigma) * t) * eps,      sigma = 1e-5
+    v   = d x_t / d t = (1 - sigma) * eps - x0                    (the regression target)
+
+The loss is the plain MSE between the predicted and target velocity (over every element of a dense
+grid, over every feature row of a sparse latent). Training times come from a logit-normal
+``t = sigmoid(N(m, s))`` with m = s = 1 (median t ~ 0.73, weighted towards noise), and the
+condition of a row is swapped for the "null" condition with probability ``p_uncond`` so that one
+network gives both the conditional and the unconditional velocity (classifier-free guidance).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+
+SIGMA_MIN = 1e-5
+
+
+@dataclass(frozen=True)
+class FlowConfig:
+    """Training-time flow-matching knobs (stored with every run)."""
+
+    sigma_min: float = SIGMA_MIN
+    t_mean: float = 1.0   # logit-normal m
+    t_std: float = 1.0    # logit-normal s
+    p_uncond: float = 0.1  # probability of dropping the condition (classifier-free guidance)
+
+    def __post_init__(self):
+        if not 0.0 <= self.sigma_min < 1.0:
+            raise ValueError(f"sigma_min must be in [0, 1), got {self.sigma_min}")
+        if self.t_std <= 0:
+            raise ValueError(f"t_std must be > 0, got {self.t_std}")
+        if not 0.0 <= self.p_uncond <= 1.0:
+            raise ValueError(f"p_uncond must be in [0, 1], got {self.p_uncond}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def _per_row(t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """Broadcast t of shape (B,) (one time per sample) or (N,) (one per row) against x (N, ...)."""
+    if t.ndim != 1 or t.shape[0] != x.shape[0]:
+        raise ValueError(f"t must have shape ({x.shape[0]},) to match x {tuple(x.shape)}, got {tuple(t.shape)}")
+    return t.to(x.dtype).reshape(-1, *([1] * (x.ndim - 1)))
+
+
+def noise_path(x0: torch.Tensor, eps: torch.Tensor, t: torch.Tensor, sigma_min: float = SIGMA_MIN) -> torch.Tensor:
+    """x_t = (1 - t) x0 + (sigma + (1 - sigma) t) eps.
+
+    x0, eps: (N, ...) data and standard-normal noise of the same shape; t: (N,) in [0, 1].
+    Returns x_t with the shape of x0: x0 at t = 0, eps at t = 1.
+    """
+    if x0.shape != eps.shape:
+        raise ValueError(f"x0 {tuple(x0.shape)} and eps {tuple(eps.shape)} must have the same shape")
+    tt = _per_row(t, x0)
+    return (1.0 - tt) * x0 + (sigma_min + (1.0 - sigma_min) * tt) * eps
+
+
+def velocity_target(x0: torch.Tensor, eps: torch.Tensor, sigma_min: float = SIGMA_MIN) -> torch.Tensor:
+    """The velocity of the path, (1 - sigma) eps - x0 (independent of t). Shape of x0."""
+    return (1.0 - sigma_min) * eps - x0
+
+
+def flow_loss(v_pred: torch.Tensor, v_target: torch.Tensor) -> torch.Tensor:
+    """Mean squared error over every element (a scalar)."""
+    if v_pred.shape != v_target.shape:
+        raise ValueError(f"prediction {tuple(v_pred.shape)} and target {tuple(v_target.shape)} differ in shape")
+    return torch.mean((v_pred.float() - v_target.float()) ** 2)
+
+
+def sample_t(n: int, *, mean: float = 1.0, std: float = 1.0, generator: torch.Generator | None = None) -> torch.Tensor:
+    """(n,) float32 training times t = sigmoid(N(mean, std))."""
+    return torch.sigmoid(mean + std * torch.randn(n, generator=generator))
+
+
+def drop_mask(n: int, p_uncond: float, generator: torch.Generator | None = None) -> torch.Tensor:
+    """(n,) bool, True where a sample's condition is replaced by the null condition."""
+    if p_uncond <= 0:
+        return torch.zeros(n, dtype=torch.bool)
+    return torch.rand(n, generator=generator) < p_uncond
