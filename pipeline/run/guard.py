@@ -18,7 +18,7 @@ import traceback
 from dataclasses import dataclass
 from typing import Any, Callable
 
-from pipeline.errors import AssetError, FilteredAsset
+from pipeline.errors import AssetError
 
 _READ_CHUNK = 1 << 20
 
@@ -78,7 +78,7 @@ def _child(fn, args, limits: GuardLimits, fd: int) -> None:
         _limit_memory(limits.max_memory_bytes)
         try:
             result = ("ok", fn(*args))
-        except (AssetError, FilteredAsset) as err:
+        except AssetError as err:
             result = ("raise", err)
         except MemoryError:
             result = ("raise", AssetError(f"ran out of memory (per-asset limit {limits.max_memory_bytes / 2**30:.1f} GiB, --max-memory-gb)"))
