@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 OUT    ?= out/sample
 STAMP  := $(VENV)/.installed
 
-.PHONY: shards test test-slow test-all bench clean venv
+.PHONY: shards test test-slow test-all bench clean venv fuzz
 
 venv: $(STAMP)
 
@@ -34,3 +34,18 @@ bench: $(STAMP)
 
 clean:
 	rm -rf out .pytest_cache
+
+## coverage-guided fuzzing of every reader and the row decoder (atheris; the `fuzz` extra), FUZZ_SECONDS each
+FUZZ_SECONDS ?= 60
+FUZZ_TARGETS ?= glb gltf obj ply stl off row
+fuzz:
+	@test -x $(BIN)/python || $(MAKE) venv
+	@$(BIN)/python -c "import atheris" 2>/dev/null || $(BIN)/pip install --quiet 'atheris>=2.3'  # the fuzz extra
+	@mkdir -p out/fuzz
+	@for t in $(FUZZ_TARGETS); do \
+		echo "== fuzz $$t ($(FUZZ_SECONDS) s)"; \
+		mkdir -p out/fuzz/$$t/corpus out/fuzz/$$t/crashes; \
+		nice -n 19 $(BIN)/python fuzz/fuzz_$$t.py out/fuzz/$$t/corpus -max_total_time=$(FUZZ_SECONDS) \
+			-max_len=4096 -rss_limit_mb=2048 -timeout=20 -artifact_prefix=out/fuzz/$$t/crashes/ -print_final_stats=1 \
+			2>&1 | tee out/fuzz/$$t/log.txt | grep -E "^(==|#[0-9]+ +DONE|stat::number_of_executed_units|.*ERROR)" ; \
+	done

@@ -133,6 +133,11 @@ def load_asset(path: str, *, max_bytes: int) -> RawMesh:
         raise AssetError(f"file is {st.st_size} bytes, over the size guard of {max_bytes} bytes (--max-bytes)")
     with os.fdopen(fd, "rb") as fh:
         data = fh.read(st.st_size)
+    return load_bytes(data, path, max_bytes=max_bytes)
+
+
+def load_bytes(data: bytes, path: str, *, max_bytes: int) -> RawMesh:
+    """``load_asset`` of bytes already read from ``path`` (glTF references resolve beside ``path``)."""
     fmt = detect_format(path, data[:4096], len(data))
     if fmt in _TEXT_READERS:
         return _read_text_mesh(data, fmt)
