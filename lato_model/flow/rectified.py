@@ -83,3 +83,19 @@ def drop_mask(n: int, p_uncond: float, generator: torch.Generator | None = None)
     if p_uncond <= 0:
         return torch.zeros(n, dtype=torch.bool)
     return torch.rand(n, generator=generator) < p_uncond
+
+
+def flow_matching_loss(velocity, x0: torch.Tensor, n_samples: int, config: FlowConfig, generator: torch.Generator,
+                       cond: torch.Tensor | None = None, rows: torch.Tensor | None = None) -> torch.Tensor:
+    """One rectified-flow training loss over a batch of ``n_samples`` (B) samples.
+
+    velocity(x_t, t, cond, drop) -> v: the model; x0: (B, ...) dense data, or (N, C) rows of B sparse
+    samples with ``rows`` (N,) int64 the sample of each row; cond: (B,) condition or None. Draws
+    t ~ logitNormal(m, s) per sample, eps ~ N(0, 1) and the dropped conditions from ``generator``.
+    Returns the scalar MSE against (1 - sigma) eps - x0.
+    """
+    t = sample_t(n_samples, mean=config.t_mean, std=config.t_std, generator=generator).to(x0.device)
+    eps = torch.randn(x0.shape, generator=generator).to(device=x0.device, dtype=x0.dtype)
+    drop = drop_mask(n_samples, config.p_uncond, generator).to(x0.device) if cond is not None else None
+    x_t = noise_path(x0, eps, t if rows is None else t[rows], config.sigma_min)
+    return flow_loss(velocity(x_t, t, cond, drop), velocity_target(x0, eps, config.sigma_min))

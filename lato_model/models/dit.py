@@ -76,8 +76,13 @@ def sincos_position(coords: torch.Tensor, dim: int) -> torch.Tensor:
 
 
 def _per_token(mod: torch.Tensor, rows: torch.Tensor | None) -> torch.Tensor:
-    """(B, K) per-sample modulation -> (B, 1, K) for dense tokens, or (N, K) gathered for sparse rows."""
-    return mod[:, None, :] if rows is None else mod[rows]
+    """(B, K) per-sample modulation -> (B, 1, K) for dense tokens, or (N, K) gathered for sparse rows.
+
+    The gather is a one-hot matrix product: its backward is a matmul, deterministic on CPU (the
+    backward of ``mod[rows]`` is a parallel scatter-add whose order, hence rounding, varies)."""
+    if rows is None:
+        return mod[:, None, :]
+    return F.one_hot(rows, mod.shape[0]).to(mod.dtype) @ mod
 
 
 def modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:

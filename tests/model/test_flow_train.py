@@ -1,0 +1,158 @@
+"""Flow models and training on tiny configs: shapes, adaLN zero-init, the loss falls, checkpoints
+round-trip, resume is exact, conditioning reaches the output."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from lato_model.models.latent_flow import LatentFlow, LatentFlowConfig, LatentStats
+from lato_model.models.structure_flow import (OccupancyAEConfig, OccupancyAutoencoder, StructureFlow,
+                                              StructureFlowConfig, grid_to_voxels, occupancy_grid, patchify,
+                                              unpatchify)
+from lato_model.sparse import SparseTensor
+from lato_model.train.flow import (FlowAsset, FlowTrainConfig, batch_loss, build_model, load_flow_config,
+                                   load_flow_run, read_run_config, train_flow)
+
+R = 16
+
+
+def shell(radius: float, res: int = R) -> np.ndarray:
+    """(A, 3) int32 voxels of a spherical shell, lexicographic."""
+    g = np.stack(np.meshgrid(*(np.arange(res),) * 3, indexing="ij"), -1).reshape(-1, 3)
+    d = np.linalg.norm(g + 0.5 - res / 2, axis=1)
+    return g[np.abs(d - radius) < 0.9].astype(np.int32)
+
+
+def assets(channels: int | None = None, n: int = 3) -> list[FlowAsset]:
+    """Shells of growing radius; latents (when asked) a smooth function of position and asset."""
+    w = np.random.default_rng(0).normal(size=(3, channels or 1)) * 0.5
+    out = []
+    for i in range(n):
+        v = shell(2.0 + 1.5 * i)
+        lat = None if channels is None else np.sin(v @ w + i).astype(np.float32) * (i + 1)
+        out.append(FlowAsset(f"a{i}", v, 50 * (i + 1), lat))
+    return out
+
+
+def test_patchify_round_trip_and_occupancy():
+    g = torch.randn(2, 3, 8, 8, 8)
+    assert patchify(g, 4).shape == (2, 8, 3 * 64)
+    assert torch.equal(unpatchify(patchify(g, 4), 4, 3), g)
+    vox = torch.tensor([[0, 1, 2, 3], [1, 0, 0, 0], [1, 7, 7, 7]], dtype=torch.int32)
+    grid = occupancy_grid(vox, 2, 8)
+    assert grid.shape == (2, 1, 8, 8, 8) and float(grid.sum()) == 3 - (2 * 512 - 3)
+    assert torch.equal(grid_to_voxels(grid), vox)
+    with pytest.raises(ValueError):
+        occupancy_grid(vox, 2, 4)
+
+
+def test_structure_flow_zero_init_and_condition():
+    cfg = StructureFlowConfig(resolution=R, patch=4, width=32, depth=2, heads=2, freq_dim=32)
+    m = StructureFlow(cfg)
+    x, t, c = torch.randn(2, 1, R, R, R), torch.rand(2), torch.tensor([4.0, 6.0])
+    out = m(x, t, c)
+    assert out.shape == x.shape and float(out.detach().abs().max()) == 0.0  # adaLN-Zero: the output layer starts at 0
+    for p in m.parameters():  # give every weight a value so the condition reaches the output
+        torch.nn.init.normal_(p, std=0.05)
+    a, b = m(x, t, c), m(x, t, torch.tensor([4.0, 9.0]))
+    assert torch.equal(a[0], b[0]) and not torch.equal(a[1], b[1])
+    null = m(x, t, c, drop=torch.tensor([True, False]))
+    assert torch.allclose(null[0], m(x[:1], t[:1], None)[0], atol=1e-6)
+    with pytest.raises(ValueError):
+        m(torch.randn(2, 1, 8, 8, 8), t, c)
+
+
+def test_latent_flow_shapes_and_stats():
+    cfg = LatentFlowConfig(channels=8, width=32, depth=2, heads=2, window=8, freq_dim=32)
+    m = LatentFlow(cfg)
+    vox = [shell(3.0), shell(5.0)]
+    coords = torch.from_numpy(np.concatenate([np.c_[np.full(len(v), b), v] for b, v in enumerate(vox)])).int()
+    x = SparseTensor(coords, torch.randn(len(coords), 8), R, 2)
+    assert m(x, torch.rand(2), torch.tensor([3.0, 5.0])).shape == (len(coords), 8)
+    with pytest.raises(ValueError, match="one time per asset"):
+        m(x, torch.rand(len(coords)), None)
+    z = torch.randn(500, 8) * 3 + 2
+    s = LatentStats.of(z)
+    n = s.normalize(z)
+    assert torch.allclose(n.mean(0), torch.zeros(8), atol=1e-5) and torch.allclose(n.std(0), torch.ones(8), atol=1e-5)
+    assert torch.allclose(s.denormalize(n), z, atol=1e-5)
+    assert torch.equal(LatentStats.from_dict(s.to_dict()).mean, s.mean)
+
+
+def tiny(kind: str, **kw) -> FlowTrainConfig:
+    return load_flow_config("tiny", kind, **kw)
+
+
+@pytest.mark.parametrize("kind", ["structure", "latent"])
+def test_loss_falls_over_a_few_steps(kind):
+    cfg = tiny(kind, steps=15, log_every=5, ema_decay=0.0)
+    data = assets(8 if kind == "latent" else None)
+    torch.manual_seed(0)
+    model = build_model(cfg)
+    from lato_model.train.flow import latent_stats
+    stats = latent_stats(data) if kind == "latent" else None
+    idx = [0, 1, 2]
+
+    def fixed_loss():
+        with torch.no_grad():
+            return float(batch_loss(cfg, model, data, idx, R, torch.Generator().manual_seed(123), stats=stats))
+
+    before = fixed_loss()
+    opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    for step in range(cfg.steps):
+        loss = batch_loss(cfg, model, data, idx, R, torch.Generator().manual_seed(step), stats=stats)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert fixed_loss() < 0.8 * before
+
+
+@pytest.mark.parametrize("kind", ["structure", "latent"])
+def test_checkpoint_round_trip_and_exact_resume(tmp_path, kind):
+    data = assets(8 if kind == "latent" else None)
+    straight = train_flow(tiny(kind, steps=6, checkpoint_every=3), data, str(tmp_path / "a"), base_resolution=R,
+                          show_progress=False)
+    assert straight["steps_run"] == 6 and math.isfinite(straight["final_loss"])
+    train_flow(tiny(kind, steps=6, checkpoint_every=3), data, str(tmp_path / "b"), base_resolution=R,
+               show_progress=False, stop_at=3)
+    with pytest.raises(ValueError, match="--resume"):
+        train_flow(tiny(kind, steps=6), data, str(tmp_path / "b"), base_resolution=R, show_progress=False)
+    resumed = train_flow(tiny(kind, steps=6, checkpoint_every=3), data, str(tmp_path / "b"), base_resolution=R,
+                         resume=True, show_progress=False)
+    assert resumed["steps_run"] == 3
+    a, b = load_flow_run(str(tmp_path / "a"), kind), load_flow_run(str(tmp_path / "b"), kind)
+    for (name, pa), pb in zip(a.model.state_dict().items(), b.model.state_dict().values()):
+        assert torch.equal(pa, pb), name
+    raw = torch.load(tmp_path / "a" / "checkpoint.pt", weights_only=True)
+    assert raw["step"] == 6 and raw["extra"]["ema"] is not None
+    log = (tmp_path / "b" / "log.csv").read_text().splitlines()
+    assert [int(r.split(",")[0]) for r in log[1:]] == [1, 2, 3, 4, 5, 6]
+    if kind == "latent":
+        doc = read_run_config(str(tmp_path / "a"))
+        assert len(doc["latent_stats"]["mean"]) == 8 and a.stats is not None
+    with pytest.raises(ValueError, match="structure flow run|latent flow run"):
+        load_flow_run(str(tmp_path / "a"), "latent" if kind == "structure" else "structure")
+
+
+def test_structure_flow_on_an_autoencoder_latent(tmp_path):
+    ae = OccupancyAutoencoder(OccupancyAEConfig(resolution=R, latent_channels=4, downsample=2, width=8))
+    assert ae.encode(torch.ones(1, 1, R, R, R)).shape == (1, 4, 8, 8, 8)
+    cfg = tiny("structure", steps=2, autoencoder={"resolution": R, "latent_channels": 4, "downsample": 2, "width": 8},
+               autoencoder_steps=3, model={"resolution": 8, "channels": 4, "patch": 2, "width": 32, "depth": 1,
+                                           "heads": 2, "freq_dim": 32})
+    train_flow(cfg, assets(), str(tmp_path / "run"), base_resolution=R, show_progress=False)
+    run = load_flow_run(str(tmp_path / "run"), "structure")
+    assert run.autoencoder is not None and (tmp_path / "run" / "autoencoder.pt").exists()
+
+
+def test_config_errors():
+    with pytest.raises(ValueError, match="unknown flow config"):
+        load_flow_config("nope", "structure")
+    with pytest.raises(ValueError, match="unknown"):
+        tiny("structure", model={"resolution": 16, "bogus": 1})
+    with pytest.raises(ValueError, match="divisible"):
+        tiny("structure", model={"resolution": 15, "patch": 4})
+    assert load_flow_config("compact", "latent").model_config().channels == 16
+    assert load_flow_config("paper", "structure").autoencoder_config().latent_resolution == 16
