@@ -7,14 +7,40 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 SAMPLE_CORPUS = REPO / "manifests" / "sample_corpus"
 SAMPLE_MANIFEST = REPO / "manifests" / "sample_corpus.jsonl"
+# small real meshes for the default tests (licences in tests/data/LICENSES.tsv); the bundled sample
+# corpus (manifests/sample_corpus/, licences in its LICENSES.tsv) serves the tests too
+TEST_DATA = REPO / "tests" / "data"
 SHARED_CORPUS = Path(os.environ.get("LATO_SHARED_CORPUS", REPO.parent / "shared" / "corpus"))
+# set (e.g. by .ci/run) where the shared corpus must be present: its tests then fail instead of skipping
+REQUIRE_CORPUS = os.environ.get("LATO_REQUIRE_CORPUS", "") not in ("", "0")
+
+
+def _corpus_missing() -> str:
+    return (f"needs the shared corpus of real meshes, not found at {SHARED_CORPUS} "
+            "(lay ../shared beside the clone or set LATO_SHARED_CORPUS)")
+
+
+def pytest_collection_modifyitems(config, items):
+    """Tests that use the ``corpus`` fixture carry the ``corpus`` marker (so ``-m "not corpus"`` works)."""
+    for item in items:
+        if "corpus" in getattr(item, "fixturenames", ()) and not item.get_closest_marker("corpus"):
+            item.add_marker(pytest.mark.corpus)
+
+
+def pytest_runtest_setup(item):
+    """A ``corpus`` test skips, with the reason printed, when the shared corpus is absent; under
+    LATO_REQUIRE_CORPUS=1 it fails instead (CI sets it, so a missing corpus cannot hide as skips)."""
+    if item.get_closest_marker("corpus") and not SHARED_CORPUS.is_dir():
+        if REQUIRE_CORPUS:
+            pytest.fail(_corpus_missing() + "; LATO_REQUIRE_CORPUS is set", pytrace=False)
+        pytest.skip(_corpus_missing())
 
 
 @pytest.fixture(scope="session")
 def corpus() -> Path:
-    """The shared corpus of real meshes (CI lays ../shared beside the clone)."""
-    if not SHARED_CORPUS.is_dir():
-        pytest.fail(f"shared corpus not found at {SHARED_CORPUS}; set LATO_SHARED_CORPUS")
+    """The shared corpus of real meshes (CI lays ../shared beside the clone); marks the test ``corpus``."""
+    if not SHARED_CORPUS.is_dir():  # reached only if the marker hook above did not run
+        pytest.skip(_corpus_missing())
     return SHARED_CORPUS
 
 

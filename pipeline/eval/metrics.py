@@ -26,18 +26,19 @@ as numpy hashes integer seeds through SeedSequence).  Consequences:
   on a surface of that area), e.g. ~2.4e-3 for the unit-size Stanford bunny
   (area 2.3) at 100k points, and ~area / (pi * n_points) for CD-L2.
 
-Face-set metrics (``face_sets_metrics``) compare faces as unordered vertex
-index triples, i.e. they assume both meshes index the same vertex array.
+Face metrics (``face_recall_precision``) compare faces as unordered vertex
+index triples, per row, i.e. they assume both meshes index the same vertex array.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from pipeline.geometry.arrays import sorted_unique
 from scipy.spatial import cKDTree
 
-_PACK_BITS = 21  # three 21-bit indices fit in a non-negative int64
+from pipeline.geometry.mesh import face_areas_normals, face_keys
+
+__all__ = ["sample_for_metrics", "point_metrics", "mesh_distance_metrics", "face_recall_precision"]
 
 
 # --------------------------------------------------------------------------
@@ -64,12 +65,6 @@ def _check_mesh(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np
     return v, f
 
 
-def _face_cross(v: np.ndarray, f: np.ndarray) -> np.ndarray:
-    """Un-normalised face normals (b - a) x (c - a): (M, 3) float64, |.| = 2 * area."""
-    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
-    return np.cross(b - a, c - a)
-
-
 def sample_for_metrics(
     vertices: np.ndarray, faces: np.ndarray, n: int = 100_000, seed: int = 0
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -83,24 +78,22 @@ def sample_for_metrics(
     v, f = _check_mesh(vertices, faces)
     if n <= 0:
         raise ValueError(f"n must be positive, got {n}")
-    cross = _face_cross(v, f)
-    dbl_area = np.linalg.norm(cross, axis=1)
-    keep = dbl_area > 0
-    total = dbl_area[keep].sum()
+    area, unit_normals = face_areas_normals(v, f)
+    keep = area > 0
+    total = area[keep].sum()
     if not np.isfinite(total) or total <= 0:
-        raise ValueError(f"mesh has zero or non-finite surface area ({total / 2}): cannot sample")
-    f, cross, dbl_area = f[keep], cross[keep], dbl_area[keep]
+        raise ValueError(f"mesh has zero or non-finite surface area ({total}): cannot sample")
+    f, area, unit_normals = f[keep], area[keep], unit_normals[keep]
 
     rng = np.random.Generator(np.random.PCG64(seed))
-    cdf = np.cumsum(dbl_area)
+    cdf = np.cumsum(area)
     idx = np.searchsorted(cdf, rng.random(n) * cdf[-1], side="right")
     idx = np.minimum(idx, len(f) - 1)  # guard the u * total == total rounding edge
     r1 = np.sqrt(rng.random(n))[:, None]
     r2 = rng.random(n)[:, None]
     a, b, c = v[f[idx, 0]], v[f[idx, 1]], v[f[idx, 2]]
     points = (1.0 - r1) * a + r1 * (1.0 - r2) * b + r1 * r2 * c
-    normals = cross[idx] / dbl_area[idx, None]
-    return points, normals
+    return points, unit_normals[idx]
 
 
 # --------------------------------------------------------------------------
@@ -172,64 +165,31 @@ def mesh_distance_metrics(
 # Face-set metrics
 # --------------------------------------------------------------------------
 
-def _as_faces(faces: np.ndarray) -> np.ndarray:
-    """(F, 3) int (F may be 0; an empty array of any shape is allowed) -> (F, 3) int64 row-sorted."""
-    f = np.asarray(faces)
-    if f.size == 0:
-        return np.zeros((0, 3), dtype=np.int64)
-    if f.ndim != 2 or f.shape[1] != 3 or not np.issubdtype(f.dtype, np.integer):
-        raise ValueError(f"faces must be an integer array of shape (F, 3), got {f.dtype} {f.shape}")
-    if f.min() < 0:
-        raise ValueError("face indices must be non-negative")
-    return np.sort(f.astype(np.int64, copy=False), axis=1)
-
-
-def face_keys(*faces: np.ndarray, force_void: bool = False) -> tuple[np.ndarray, ...]:
-    """One int64 key per face, equal iff the faces have the same vertex set.
-
-    Each argument: (F_i, 3) int, non-negative.  Returns a tuple of (F_i,)
-    int64 arrays whose keys are comparable ACROSS the arguments (vertex order
-    within a face is ignored).  If every index is < 2**21 the sorted triple is
-    packed as i<<42 | j<<21 | k; otherwise (or with ``force_void``) rows are
-    viewed as 24-byte void scalars and replaced by their joint unique rank.
-    """
-    sorted_faces = [_as_faces(f) for f in faces]
-    top = max((int(f.max()) for f in sorted_faces if len(f)), default=0)
-    if top < (1 << _PACK_BITS) and not force_void:
-        return tuple((f[:, 0] << 42) | (f[:, 1] << 21) | f[:, 2] for f in sorted_faces)
-    stacked = np.ascontiguousarray(np.concatenate(sorted_faces))
-    rows = stacked.view(np.dtype((np.void, 3 * stacked.itemsize))).ravel()
-    inverse = np.unique(rows, return_inverse=True)[1].reshape(-1).astype(np.int64)
-    return tuple(np.split(inverse, np.cumsum([len(f) for f in sorted_faces])[:-1]))
-
-
 def _ratio(num: int, den: int) -> float:
-    """num / den with 0/0 := 1.0 and x/0 := 0.0."""
-    if den == 0:
-        return 1.0 if num == 0 else 0.0
-    return num / den
+    """num / den with 0/0 := 1.0 (num <= den always holds here)."""
+    return 1.0 if den == 0 else num / den
 
 
-def face_sets_metrics(pred_faces: np.ndarray, gt_faces: np.ndarray) -> dict[str, float | int]:
-    """Recall / precision of predicted faces against ground-truth faces.
+def face_recall_precision(pred_faces: np.ndarray, gt_faces: np.ndarray) -> dict[str, float | int]:
+    """Per-face recall and precision of predicted faces against ground-truth faces (the one definition).
 
-    pred_faces: (F1, 3) int; gt_faces: (F2, 3) int, indexing the SAME vertex
-    array.  Faces are unordered vertex triples (orientation and rotation are
-    ignored) and are compared as SETS: duplicates count once, so
-    ``n_pred_faces`` / ``n_gt_faces`` are the numbers of distinct triples.
-    recall = n_matched / n_gt_faces, precision = n_matched / n_pred_faces,
-    with 0/0 defined as 1.0 (nothing to find, nothing wrong) and x/0 as 0.0
-    (kept for completeness: n_matched <= both counts, so x/0 cannot occur).
-    Returns {'face_recall', 'face_precision' (float), 'n_pred_faces',
-    'n_gt_faces', 'n_matched' (int)}.
+    pred_faces: (F1, 3) int; gt_faces: (F2, 3) int, indexing the SAME vertex array. A face is its
+    unordered vertex triple (orientation and corner rotation are ignored). Counted per ROW:
+    recall = (gt rows whose triple is among the predicted faces) / F2, precision = (predicted rows
+    whose triple is among the gt faces) / F1; 0/0 is 1.0 (nothing to find, nothing wrong). The oracle
+    passes the clean faces mapped to merged vertices as gt, so a face collapsed by a vertex collision
+    (a repeated index, never a 3-cycle) counts as lost.
+    Returns {'face_recall', 'face_precision' (float), 'n_pred_faces', 'n_gt_faces', 'n_gt_found',
+    'n_pred_correct' (int)}.
     """
     kp, kg = face_keys(pred_faces, gt_faces)
-    up, ug = sorted_unique(kp), sorted_unique(kg)
-    matched = int(np.intersect1d(up, ug, assume_unique=True).size)
+    found = int(np.isin(kg, kp).sum())
+    correct = int(np.isin(kp, kg).sum())
     return {
-        "face_recall": _ratio(matched, len(ug)),
-        "face_precision": _ratio(matched, len(up)),
-        "n_pred_faces": int(len(up)),
-        "n_gt_faces": int(len(ug)),
-        "n_matched": matched,
+        "face_recall": _ratio(found, len(kg)),
+        "face_precision": _ratio(correct, len(kp)),
+        "n_pred_faces": int(len(kp)),
+        "n_gt_faces": int(len(kg)),
+        "n_gt_found": found,
+        "n_pred_correct": correct,
     }

@@ -17,19 +17,11 @@ import pyarrow.parquet as pq
 from pipeline.format import layout
 from pipeline.format import schema as fmt
 from pipeline.geometry.labels import vertex_octree
-from pipeline.eval.metrics import face_keys, mesh_distance_metrics
+from pipeline.errors import AssetStatus
+from pipeline.eval.metrics import face_recall_precision, mesh_distance_metrics
 from pipeline.geometry.reconstruct import mesh_from_labels
 
 METRIC_KEYS = ("face_recall", "face_precision", "collision_rate", "cd_l1", "cd_l2", "hd", "nc")
-
-
-def face_recall_precision(rebuilt: np.ndarray, clean_mapped: np.ndarray) -> tuple[float, float]:
-    """Per-face recall over the clean mesh's M faces (mapped to merged vertices: a face collapsed by
-    a vertex collision is lost) and precision over the rebuilt triangles (an extra 3-cycle is wrong)."""
-    k_rebuilt, k_clean = face_keys(rebuilt, clean_mapped)
-    recall = float(np.isin(k_clean, k_rebuilt).mean()) if len(k_clean) else 1.0
-    precision = float(np.isin(k_rebuilt, k_clean).mean()) if len(k_rebuilt) else float(len(k_clean) == 0)
-    return recall, precision
 
 
 def oracle_row(row: dict, n_points: int = 100_000, seed: int = 0) -> dict:
@@ -43,7 +35,8 @@ def oracle_row(row: dict, n_points: int = 100_000, seed: int = 0) -> dict:
     out = {"asset_id": row["asset_id"], "n_vertices": int(row["n_vertices"]), "n_faces": int(row["n_faces"]),
            "n_rebuilt_vertices": len(rec_v), "n_rebuilt_faces": len(rec_f),
            "collision_rate": int(row["n_vertex_collisions"]) / max(int(row["n_vertices"]), 1)}
-    out["face_recall"], out["face_precision"] = face_recall_precision(rec_f, vertex_map[faces])
+    faces_found = face_recall_precision(rec_f, vertex_map[faces])
+    out["face_recall"], out["face_precision"] = faces_found["face_recall"], faces_found["face_precision"]
     try:
         out.update(mesh_distance_metrics(rec_v, rec_f, vertices, faces, n_points=n_points, seed=seed))
     except ValueError as err:  # no triangle survived the rebuild
@@ -53,7 +46,7 @@ def oracle_row(row: dict, n_points: int = 100_000, seed: int = 0) -> dict:
 
 def run_oracle(out_dir: str, json_path: str | None = None, n_points: int = 100_000) -> tuple[list[dict], dict]:
     """Per-asset metrics for every sampled asset, and their means; optionally one JSON line each."""
-    records = [r for r in layout.read_assets(out_dir) if r["status"] == "ok" and r.get("shard_file")]
+    records = [r for r in layout.read_assets(out_dir) if r["status"] == AssetStatus.OK and r.get("shard_file")]
     if not records:
         raise ValueError(f"{out_dir} has no shard rows: run `lato shards` first")
     results = []

@@ -13,6 +13,7 @@ import numpy as np
 from pipeline.format import schema as fmt
 from pipeline.geometry import labels, vdf
 from pipeline.geometry.arrays import sorted_unique
+from pipeline.geometry.mesh import edges_unique
 
 
 @dataclass(frozen=True)
@@ -68,7 +69,7 @@ def compute(vertices: np.ndarray, faces: np.ndarray, asset_id: str, config: Samp
     out = {"samples": samples, "points": points, "features": feats, "active_voxels": active, "octree": octree,
            "topology": topo}
     if config.edge_voxels:
-        out["edge_voxels"] = labels.edge_voxels(vertices, vdf.mesh_edges(faces), config.base_resolution, config.levels)
+        out["edge_voxels"] = labels.edge_voxels(vertices, edges_unique(faces), config.base_resolution, config.levels)
     return out
 
 

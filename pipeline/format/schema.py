@@ -15,6 +15,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from pipeline.errors import AssetStatus
+
 SCHEMA_VERSION = 1
 COMPRESSION = "zstd"
 
@@ -28,7 +30,7 @@ _ASSET_FIELDS = [
     ("path", pa.string(), "file path read"),
     ("license", pa.string(), "manifest 'license' column ('' when absent)"),
     ("uid", pa.string(), "manifest 'uid' column ('' when absent)"),
-    ("status", pa.string(), "ok | failed | filtered | duplicate"),
+    ("status", pa.string(), " | ".join(AssetStatus)),
     ("reason", pa.string(), "why the asset is not ok ('' only when ok); filtered: 'rule: detail'"),
     ("duplicate_of", pa.string(), "asset_id of the first asset with identical id or cleaned geometry"),
     ("format", pa.string(), "format read from the content (glb, gltf, obj, ply, stl, off)"),

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from pipeline.errors import AssetStatus
 from pipeline.format import layout
 from pipeline.format import schema as fmt
 
@@ -11,7 +12,7 @@ from pipeline.format import schema as fmt
 def asset_arrays(out_dir: str, asset_id: str) -> dict[str, np.ndarray]:
     """Every array the dataset holds for ``asset_id``, decoded (see README for the keys)."""
     rec = layout.find_asset(layout.read_assets(out_dir), asset_id)
-    if rec["status"] != "ok":
+    if rec["status"] != AssetStatus.OK:
         raise ValueError(f"asset {asset_id} has status {rec['status']!r}: {rec['reason']}")
     if rec.get("shard_file"):
         from pipeline.format.codec import decode_row

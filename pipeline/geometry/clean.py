@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pipeline.errors import AssetError
+from pipeline.geometry.mesh import face_areas
 
 # a face is zero-area when its area is below this fraction of (max extent)^2
 ZERO_AREA_RELATIVE = 1e-12
@@ -139,13 +140,6 @@ def _drop_duplicate_faces(f: np.ndarray) -> tuple[np.ndarray, int]:
     first = order[np.r_[True, np.any(s[1:] != s[:-1], axis=1)]]
     first.sort()
     return f[first], len(f) - len(first)
-
-
-def face_areas(v: np.ndarray, f: np.ndarray) -> np.ndarray:
-    """(M,) float64 triangle areas."""
-    v = np.asarray(v, dtype=np.float64)
-    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
-    return 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
 
 
 def geometry_hash(vertices: np.ndarray, faces: np.ndarray) -> str:

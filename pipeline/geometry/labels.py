@@ -24,6 +24,7 @@ import numba
 import numpy as np
 
 from pipeline.geometry.arrays import sorted_unique  # noqa: F401  (re-exported: part of this module's API)
+from pipeline.geometry.mesh import csr_edges_unique
 
 DEFAULT_BASE_RESOLUTION = 128
 DEFAULT_LEVELS = 3
@@ -226,7 +227,8 @@ class MergedTopology(NamedTuple):
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
-def _sort3(a, b, c):
+def _ascending3(a, b, c):
+    """Three integers in ascending order."""
     if a > b:
         a, b = b, a
     if b > c:
@@ -234,22 +236,6 @@ def _sort3(a, b, c):
         if a > b:
             a, b = b, a
     return a, b, c
-
-
-@numba.njit(cache=True, nogil=True)
-def _sort_small(x):
-    """In-place ascending sort of a 1-D slice (insertion sort when short)."""
-    n = x.shape[0]
-    if n > 32:
-        x[:] = np.sort(x)
-        return
-    for i in range(1, n):
-        v = x[i]
-        j = i - 1
-        while j >= 0 and x[j] > v:
-            x[j + 1] = x[j]
-            j -= 1
-        x[j + 1] = v
 
 
 @numba.njit(cache=True, nogil=True)
@@ -288,7 +274,7 @@ def _dedupe_faces(rem, n):
     hig = np.empty(start[n], np.int64)
     for f in range(m):
         if ok[f]:
-            lo, md, hi = _sort3(rem[f, 0], rem[f, 1], rem[f, 2])
+            lo, md, hi = _ascending3(rem[f, 0], rem[f, 1], rem[f, 2])
             t = fill[lo]
             bucket[t], mid[t], hig[t] = f, md, hi
             fill[lo] += 1
@@ -322,62 +308,6 @@ def _dedupe_faces(rem, n):
     return out
 
 
-@numba.njit(cache=True, nogil=True)
-def _csr_unique_edges(rem, n):
-    """(E, 2) int32 unique (lo, hi) corner edges of (M, 3) faces, lexicographic, self-loops dropped.
-
-    Counting sort by lo (O(M)), then each lo's short list of hi values is sorted and deduplicated.
-    """
-    m = rem.shape[0]
-    start = np.zeros(n + 1, np.int64)
-    for f in range(m):
-        for c in range(3):
-            a = rem[f, c]
-            b = rem[f, (c + 1) % 3]
-            if a != b:
-                start[min(a, b) + 1] += 1
-    for i in range(n):
-        start[i + 1] += start[i]
-    fill = start[:-1].copy()
-    his = np.empty(start[n], np.int32)
-    for f in range(m):
-        for c in range(3):
-            a = rem[f, c]
-            b = rem[f, (c + 1) % 3]
-            if a != b:
-                lo = min(a, b)
-                his[fill[lo]] = max(a, b)
-                fill[lo] += 1
-    e = 0
-    for i in range(n):
-        s, t = start[i], start[i + 1]
-        if t > s:
-            seg = his[s:t]
-            _sort_small(seg)
-            e += 1
-            for j in range(1, t - s):
-                if seg[j] != seg[j - 1]:
-                    e += 1
-    out = np.empty((e, 2), np.int32)
-    k = 0
-    for i in range(n):
-        s, t = start[i], start[i + 1]
-        for j in range(s, t):
-            if j == s or his[j] != his[j - 1]:
-                out[k, 0] = i
-                out[k, 1] = his[j]
-                k += 1
-    return out
-
-
-def unique_edges(faces: np.ndarray, n_vertices: int, vertex_map: np.ndarray | None = None) -> np.ndarray:
-    """(E, 2) int32 unique undirected edges (i < j, lexicographic) of (M, 3) faces (optionally remapped
-    through (N,) ``vertex_map`` first); self-loops dropped. Indices must be < ``n_vertices``."""
-    f = np.ascontiguousarray(faces).reshape(-1, 3)
-    rem = f.astype(np.int32) if vertex_map is None else _remap(f, np.ascontiguousarray(vertex_map))
-    return _csr_unique_edges(rem, int(n_vertices))
-
-
 def merged_topology(faces: np.ndarray, vertex_map: np.ndarray) -> MergedTopology:
     """Remap (M, 3) faces through (N,) ``vertex_map``.
 
@@ -389,7 +319,7 @@ def merged_topology(faces: np.ndarray, vertex_map: np.ndarray) -> MergedTopology
     vm = np.ascontiguousarray(vertex_map)
     n = int(vm.max()) + 1 if vm.size else 1
     rem = _remap(np.ascontiguousarray(faces).reshape(-1, 3), vm)
-    return MergedTopology(_dedupe_faces(rem, n), _csr_unique_edges(rem, n))
+    return MergedTopology(_dedupe_faces(rem, n), csr_edges_unique(rem, n)[0])
 
 
 # ----------------------------------------------------------------------------- active voxels

@@ -8,7 +8,7 @@ and the faces are the triangles (3-cycles) of the edge graph.  So
 
 Reconstructed triangles carry no orientation (rows are sorted i < j < k);
 ``orient_like`` can copy orientation from reference faces.  Orientation does
-not change any metric in ``pipeline.metrics``: NC uses |cos| and the
+not change any metric in ``pipeline.eval.metrics``: NC uses |cos| and the
 face-set metrics compare unordered triples.
 """
 
@@ -19,7 +19,7 @@ import numpy as np
 
 from pipeline.geometry.arrays import sorted_unique
 from pipeline.geometry.labels import voxel_centers  # noqa: F401  (the project's one vertex anchor)
-from pipeline.eval.metrics import face_keys
+from pipeline.geometry.mesh import face_keys
 
 
 def _clean_edges(edges: np.ndarray, n_vertices: int) -> np.ndarray:

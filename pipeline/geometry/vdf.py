@@ -27,8 +27,10 @@ Storage (``SurfaceSamples.encode()``)
   float32), a/b = the edge's (min index, max index) vertices.
 
 Features: ``[p (3), n (3), d0 (3), d1 (3), d2 (3)]`` float32, ``d_k = v_k - p`` (float32
-arithmetic) with the triplet sorted like the public LATO loader (memcmp order of each vertex's
-12 little-endian float32 bytes, i.e. argsort of an ``np.void`` view).
+arithmetic), the face's corners in ``mesh.sorted_corners`` order (lexicographic (x, y, z) of the
+stored float32 vertices, ties by index; NOT the public loader's memcmp-of-bytes order, see
+``pipeline.geometry.mesh``). Edge points: the triplet (start, end, virtual vertex) in the same
+lexicographic order, ties kept in that slot order.
 """
 
 from __future__ import annotations
@@ -40,7 +42,7 @@ import numba
 import numpy as np
 
 from pipeline.geometry.arrays import sorted_unique
-from pipeline.geometry.labels import unique_edges
+from pipeline.geometry.mesh import edges_unique, face_areas, face_areas_normals, face_cross_at, sorted_corners, sorted_corners_at
 
 DEFAULT_N_POINTS = 819_200
 BARY_BITS = 20
@@ -76,91 +78,6 @@ def sample_rng(asset_id: str, seed: int) -> np.random.Generator:
     """``Generator(PCG64)`` seeded from sha256(f"{asset_id}:{seed}") -- identical on any machine."""
     digest = hashlib.sha256(f"{asset_id}:{seed}".encode("utf-8")).digest()
     return np.random.Generator(np.random.PCG64(int.from_bytes(digest, "little")))
-
-
-@numba.njit(cache=True, nogil=True)
-def _face_geometry(vertices, faces):
-    """Twice-areas (M,) float64 and unit normals (M, 3) float32 (zero for zero-area faces)."""
-    m = faces.shape[0]
-    area2 = np.empty(m, np.float64)
-    normals = np.zeros((m, 3), np.float32)
-    for f in range(m):
-        i, j, k = faces[f, 0], faces[f, 1], faces[f, 2]
-        ax, ay, az = np.float64(vertices[i, 0]), np.float64(vertices[i, 1]), np.float64(vertices[i, 2])
-        ux = np.float64(vertices[j, 0]) - ax
-        uy = np.float64(vertices[j, 1]) - ay
-        uz = np.float64(vertices[j, 2]) - az
-        vx = np.float64(vertices[k, 0]) - ax
-        vy = np.float64(vertices[k, 1]) - ay
-        vz = np.float64(vertices[k, 2]) - az
-        nx = uy * vz - uz * vy
-        ny = uz * vx - ux * vz
-        nz = ux * vy - uy * vx
-        s = np.sqrt(nx * nx + ny * ny + nz * nz)
-        area2[f] = s
-        if s > 0.0:
-            normals[f, 0] = nx / s
-            normals[f, 1] = ny / s
-            normals[f, 2] = nz / s
-    return area2, normals
-
-
-def face_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(M,) float64 face areas (cross product in float64)."""
-    return _face_geometry(_as_vertices(vertices), _as_faces(faces))[0] * 0.5
-
-
-def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(M, 3) float32 unit normals cross(b-a, c-a)/|.| computed in float64; zero rows for zero area."""
-    return _face_geometry(_as_vertices(vertices), _as_faces(faces))[1]
-
-
-# ----------------------------------------------------------------------------- byte-order sort
-
-
-@numba.njit(cache=True, nogil=True, inline="always")
-def _bytes_less(b, i, j):
-    """memcmp(b[i], b[j]) < 0 for rows of a (n, 12) uint8 array."""
-    for t in range(12):
-        x = b[i, t]
-        y = b[j, t]
-        if x != y:
-            return x < y
-    return False
-
-
-@numba.njit(cache=True, nogil=True, inline="always")
-def _sort3(vbytes, a, b, c):
-    """Vertex ids a, b, c ordered by memcmp of their bytes (insertion sort; stable for equal bytes)."""
-    if _bytes_less(vbytes, b, a):
-        a, b = b, a
-    if _bytes_less(vbytes, c, b):
-        b, c = c, b
-        if _bytes_less(vbytes, b, a):
-            a, b = b, a
-    return a, b, c
-
-
-@numba.njit(cache=True, nogil=True)
-def _sorted_corners(vbytes, faces):
-    """(M, 3) int64 vertex ids of each face ordered by memcmp of the vertices' float32 bytes.
-
-    A 3-element insertion sort (stable for byte-identical vertices, like numpy's argsort of 3).
-    """
-    m = faces.shape[0]
-    out = np.empty((m, 3), np.int64)
-    for f in range(m):
-        a, b, c = _sort3(vbytes, faces[f, 0], faces[f, 1], faces[f, 2])
-        out[f, 0] = a
-        out[f, 1] = b
-        out[f, 2] = c
-    return out
-
-
-def sorted_face_corners(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(M, 3) int64: each face's vertex ids in the LATO loader's void-bytes order (M work)."""
-    v = _as_vertices(vertices)
-    return _sorted_corners(v.view(np.uint8).reshape(-1, 12), _as_faces(faces))
 
 
 # ----------------------------------------------------------------------------- sampling
@@ -201,12 +118,11 @@ def draw_raw(vertices, faces, n_points=DEFAULT_N_POINTS, asset_id="", seed=0, ed
     v, f = _as_vertices(vertices), _as_faces(faces)
     n_surf, n_edge = _split_points(int(n_points), float(edge_fraction))
     rng = sample_rng(asset_id, seed)
-    area2, _ = _face_geometry(v, f)
-    counts = _multinomial(rng, n_surf, area2, "face area")
+    counts = _multinomial(rng, n_surf, face_areas(v, f), "face area")
     r = rng.random((n_surf, 2))
     _fold_inplace(r)
     if n_edge:
-        edges = mesh_edges(f)
+        edges = edges_unique(f)
         lengths = np.linalg.norm(v[edges[:, 1]].astype(np.float64) - v[edges[:, 0]], axis=1)
         lengths[~_edge_has_face(v, f, edges)] = 0.0
         edge_counts = _multinomial(rng, n_edge, lengths, "edge length")
@@ -390,10 +306,10 @@ def _decode_edges(vertices, edges, counts, blob, out_points, out_edge):
 
 
 def decode_edge_points(vertices, faces, samples: SurfaceSamples, edges=None) -> tuple[np.ndarray, np.ndarray]:
-    """Edge points (K_e, 3) float32 and their ids (K_e,) into ``mesh_edges(faces)`` (pass it to reuse)."""
+    """Edge points (K_e, 3) float32 and their ids (K_e,) into ``edges_unique(faces)`` (pass it to reuse)."""
     v = _as_vertices(vertices)
     k = samples.n_edge
-    edges = mesh_edges(faces) if edges is None else np.ascontiguousarray(edges, dtype=np.int64)
+    edges = edges_unique(faces) if edges is None else np.ascontiguousarray(edges, dtype=np.int64)
     if k and samples.edge_counts.shape[0] != edges.shape[0]:
         raise ValueError("samples were drawn on a mesh with a different edge count")
     pts = np.empty((k, 3), np.float32)
@@ -407,8 +323,8 @@ def decode_edge_points(vertices, faces, samples: SurfaceSamples, edges=None) -> 
 
 
 @numba.njit(cache=True, nogil=True)
-def _gather_features_sorted(vertices, vbytes, points, face_index, faces, out):
-    """out[p] = [p, n[f], v[c0]-p, v[c1]-p, v[c2]-p] (float32 arithmetic), c = void-bytes order.
+def _gather_features_sorted(vertices, points, face_index, faces, out):
+    """out[p] = [p, n[f], v[c0]-p, v[c1]-p, v[c2]-p] (float32 arithmetic), c = corner order.
 
     Each face's normal and corner order are computed on the fly, once per run of equal face ids
     (surface points are face-grouped), so no (M, ...) tables are built."""
@@ -420,21 +336,12 @@ def _gather_features_sorted(vertices, vbytes, points, face_index, faces, out):
         if f != last:
             last = f
             a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
-            ux = np.float64(vertices[b, 0]) - np.float64(vertices[a, 0])
-            uy = np.float64(vertices[b, 1]) - np.float64(vertices[a, 1])
-            uz = np.float64(vertices[b, 2]) - np.float64(vertices[a, 2])
-            vx = np.float64(vertices[c, 0]) - np.float64(vertices[a, 0])
-            vy = np.float64(vertices[c, 1]) - np.float64(vertices[a, 1])
-            vz = np.float64(vertices[c, 2]) - np.float64(vertices[a, 2])
-            gx = uy * vz - uz * vy
-            gy = uz * vx - ux * vz
-            gz = ux * vy - uy * vx
-            s = np.sqrt(gx * gx + gy * gy + gz * gz)
+            gx, gy, gz, s = face_cross_at(vertices, a, b, c)
             if s > 0.0:
                 nx, ny, nz = np.float32(gx / s), np.float32(gy / s), np.float32(gz / s)
             else:
                 nx = ny = nz = np.float32(0.0)
-            c0, c1, c2 = _sort3(vbytes, a, b, c)
+            c0, c1, c2 = sorted_corners_at(vertices, a, b, c)
         px, py, pz = points[p, 0], points[p, 1], points[p, 2]
         out[p, 0] = px
         out[p, 1] = py
@@ -467,7 +374,7 @@ def vdf_features(vertices, faces, points, face_index, out=None) -> np.ndarray:
         out = np.empty((pts.shape[0], N_FEATURES), np.float32)
     elif out.shape != (pts.shape[0], N_FEATURES) or out.dtype != np.float32 or not out.flags.c_contiguous:
         raise ValueError("out must be a C-contiguous (K, 15) float32 array")
-    _gather_features_sorted(v, v.view(np.uint8).reshape(-1, 12), pts, fi, f, out)
+    _gather_features_sorted(v, pts, fi, f, out)
     return out
 
 
@@ -499,18 +406,12 @@ def vdf_fields(vertices, faces, points, face_index) -> VDFFields:
 # ----------------------------------------------------------------------------- edges (edge mode)
 
 
-def mesh_edges(faces) -> np.ndarray:
-    """(E, 2) int64 unique undirected edges (i < j), sorted lexicographically; self-loops dropped."""
-    f = _as_faces(faces)
-    n = int(f.max()) + 1 if f.size else 1
-    return unique_edges(f, n).astype(np.int64)
-
-
 def _edge_corners(vertices, faces, edges):
     """For every corner-edge of a positive-area face: (edge id, face id, opposite vertex), face-major."""
     f = _as_faces(faces)
-    area2, normals = _face_geometry(_as_vertices(vertices), f)
-    good = np.flatnonzero(area2 > 0.0)
+    areas, normals = face_areas_normals(_as_vertices(vertices), f)
+    normals = normals.astype(np.float32)  # the edge normal is built from the features' float32 normals
+    good = np.flatnonzero(areas > 0.0)
     g = f[good]
     a = g[:, [0, 1, 2]].ravel()
     b = g[:, [1, 2, 0]].ravel()
@@ -533,8 +434,8 @@ def _edge_has_face(vertices, faces, edges) -> np.ndarray:
 
 @dataclass(frozen=True)
 class EdgeTriplets:
-    """Per requested edge: triplets (n, 3, 3) float32 in void-bytes order (edge start, edge end,
-    virtual vertex before sorting) and normals (n, 3) float32."""
+    """Per requested edge: triplets (n, 3, 3) float32 (edge start, edge end, virtual vertex) in corner
+    order (lexicographic (x, y, z), ties kept in that slot order) and normals (n, 3) float32."""
 
     triplets: np.ndarray
     normals: np.ndarray
@@ -574,15 +475,15 @@ def edge_triplets(vertices, faces, edges, edge_ids) -> EdgeTriplets:
     norm = np.linalg.norm(nsum, axis=1, keepdims=True)
     nrm = np.where(has2[:, None] & (norm >= 1e-6), nsum / np.maximum(norm, 1e-300), n1).astype(np.float32)
     tri = np.stack([v[edges[uniq, 0]], v[edges[uniq, 1]], virt], axis=1)  # (n_unique, 3, 3)
-    order = np.argsort(np.ascontiguousarray(tri).view(np.dtype((np.void, 12)))[..., 0], axis=1)
-    tri = np.take_along_axis(tri, order[:, :, None], axis=1)
+    slots = np.arange(3 * len(tri), dtype=np.int64).reshape(-1, 3)  # index ties = slot order
+    tri = tri.reshape(-1, 3)[sorted_corners(tri.reshape(-1, 3), slots)]
     back = np.searchsorted(uniq, ids)
     return EdgeTriplets(np.ascontiguousarray(tri[back]), nrm[back])
 
 
 def edge_vdf_features(vertices, faces, points, edge_index, edges=None) -> np.ndarray:
     """(K_e, 15) float32 ``[p, n, d0, d1, d2]`` for edge points, ``d_k = triplet_k - p`` (float32)."""
-    edges = mesh_edges(faces) if edges is None else np.ascontiguousarray(edges, dtype=np.int64)
+    edges = edges_unique(faces) if edges is None else np.ascontiguousarray(edges, dtype=np.int64)
     pts = np.ascontiguousarray(points, dtype=np.float32).reshape(-1, 3)
     out = np.empty((pts.shape[0], N_FEATURES), np.float32)
     if not len(pts):
@@ -602,7 +503,7 @@ def sample_features(vertices, faces, samples: SurfaceSamples) -> tuple[np.ndarra
     vdf_features(vertices, faces, pts, fidx, out=feats[:k_s])
     if k_e == 0:
         return pts, feats
-    edges = mesh_edges(faces)
+    edges = edges_unique(faces)
     epts, eidx = decode_edge_points(vertices, faces, samples, edges)
     feats[k_s:] = edge_vdf_features(vertices, faces, epts, eidx, edges)
     return np.concatenate([pts, epts]), feats

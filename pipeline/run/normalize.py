@@ -8,16 +8,14 @@ input order, because "duplicate of the first" needs the global order.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
-import stat
 import time
 from dataclasses import asdict, dataclass
 
 
 from pipeline.geometry.clean import CleanMesh, clean_and_normalize, face_areas, geometry_hash
-from pipeline.errors import AssetError
+from pipeline.errors import AssetError, AssetStatus
 from pipeline.run.guard import GuardLimits, run_guarded
 from pipeline.format.layout import file_digest
 from pipeline.io.inputs import AssetRef
@@ -54,23 +52,21 @@ def preload() -> None:
 
 def normalize_asset(ref: AssetRef, config: NormalizeConfig) -> tuple[dict, CleanMesh | None]:
     """The asset's record (see ``pipeline.format.ASSETS_SCHEMA``) and its clean mesh when ok."""
-    start = time.perf_counter()
-    digest = "" if ref.error else _digest(ref.path, config.max_bytes)
-    asset_id = ref.asset_id or (digest[:32] if digest else "unread-" + hashlib.sha256(ref.path.encode("utf-8", "surrogatepass")).hexdigest()[:24])
-    record = {"asset_id": asset_id, "source": ref.source, "path": ref.path, "license": ref.license,
+    record = {"asset_id": ref.asset_id, "source": ref.source, "path": ref.path, "license": ref.license,
               "uid": ref.uid, "input_index": ref.input_index}
+    start = time.perf_counter()
     mesh = None
     try:
         if ref.error:
             raise AssetError(ref.error)
-        info, mesh = run_guarded(_normalize_work, ref.path, digest, config, limits=config.limits())
+        info, mesh = run_guarded(_normalize_work, ref.path, config, limits=config.limits())
         record.update(info)
         rule = filter_rule(info, config)
-        record["status"], record["reason"] = ("filtered", rule) if rule else ("ok", "")
+        record["status"], record["reason"] = (AssetStatus.FILTERED, rule) if rule else (AssetStatus.OK, "")
         if rule:
             mesh = None
     except AssetError as err:
-        record["status"], record["reason"] = "failed", str(err)
+        record["status"], record["reason"] = AssetStatus.FAILED, str(err)
         mesh = None
     record["seconds"] = round(time.perf_counter() - start, 4)
     return record, mesh
@@ -89,20 +85,9 @@ def filter_rule(info: dict, config: NormalizeConfig) -> str:
     return ""
 
 
-def _digest(path: str, max_bytes: int) -> str:
-    """sha256 of a regular file within the size guard ('' otherwise: load_asset then says why)."""
-    try:
-        st = os.stat(path)
-        if not stat.S_ISREG(st.st_mode) or st.st_size > max_bytes:
-            return ""
-        return file_digest(path)
-    except OSError:
-        return ""
-
-
-def _normalize_work(path: str, digest: str, config: NormalizeConfig) -> tuple[dict, CleanMesh]:
+def _normalize_work(path: str, config: NormalizeConfig) -> tuple[dict, CleanMesh]:
     raw = load_asset(path, max_bytes=config.max_bytes)  # the size guard runs before any read
-    info = {"format": raw.format, "source_sha256": digest or file_digest(path), "source_bytes": os.path.getsize(path),
+    info = {"format": raw.format, "source_sha256": file_digest(path), "source_bytes": os.path.getsize(path),
             "n_geometries": raw.n_geometries, "n_instances": raw.n_instances,
             "skipped_primitives": json.dumps(raw.skipped_primitives, sort_keys=True)}
     if len(raw.faces) > 4 * config.max_faces:  # far over the limit: skip the expensive steps
@@ -132,7 +117,7 @@ def mark_duplicates(records: list[dict]) -> None:
             continue
         first_id[rec["asset_id"]] = rec
         g = rec.get("geometry_hash")
-        if rec["status"] != "ok" or not g:
+        if rec["status"] != AssetStatus.OK or not g:
             continue
         if g in first_geom:
             _set_duplicate(rec, first_geom[g], "cleaned geometry identical")
@@ -141,6 +126,6 @@ def mark_duplicates(records: list[dict]) -> None:
 
 
 def _set_duplicate(rec: dict, first: dict, why: str) -> None:
-    rec["status"] = "duplicate"
+    rec["status"] = AssetStatus.DUPLICATE
     rec["duplicate_of"] = first["asset_id"]
     rec["reason"] = f"{why} to {first['asset_id']} ({first['source']})"

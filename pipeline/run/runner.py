@@ -24,6 +24,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from tqdm import tqdm
 
+from pipeline.errors import AssetStatus
 from pipeline.format import layout
 from pipeline.format import schema as fmt
 from pipeline.run.executors import LocalExecutor, TaskDied
@@ -72,7 +73,7 @@ class Summary:
 
     def text(self) -> str:
         total = sum(self.counts.values())
-        parts = ", ".join(f"{self.counts.get(s, 0)} {s}" for s in ("ok", "failed", "filtered", "duplicate"))
+        parts = ", ".join(f"{self.counts.get(s, 0)} {s}" for s in tuple(AssetStatus))
         lines = [f"{total} assets: {parts}", f"wrote {self.bytes_written / 2**20:.1f} MiB to {self.out_dir}"]
         lines += [f"{k}: {v}" for k, v in self.timing.items()]
         if self.reasons:
@@ -118,9 +119,9 @@ def sample_task(asset_id: str, meshes: StageDir, stage: StageDir, config: Sample
     try:
         row = run_guarded(sample_row, asset_id, vertices, faces, mesh["center"], mesh["scale"], config,
                           limits=normalize.limits())
-        record = {"status": "ok", **row_stats(row)}
+        record = {"status": AssetStatus.OK, **row_stats(row)}
     except AssetError as err:
-        row, record = None, {"status": "failed", "reason": f"sample stage: {err}"}
+        row, record = None, {"status": AssetStatus.FAILED, "reason": f"sample stage: {err}"}
     record["sample_seconds"] = round(time.perf_counter() - start, 4)
     stage.commit(asset_id, record, row)
     return record
@@ -166,11 +167,11 @@ def run(inputs: list[str], out_dir: str, config: RunConfig, executor=None, *, re
     for ref, result in _tasks(executor, normalize_task, todo, norm_stage, config.normalize,
                               key=lambda r: r.asset_id, desc="normalize", progress=progress):
         if isinstance(result, TaskDied):
-            norm_stage.commit(ref.asset_id, {"status": "failed", "reason": result.reason}, None)
+            norm_stage.commit(ref.asset_id, {"status": AssetStatus.FAILED, "reason": result.reason}, None)
     stored = {r.asset_id: norm_stage.read_record(r.asset_id) for r in distinct}
     records = [{**stored[r.asset_id], **{k: getattr(r, k) for k in REF_FIELDS}} for r in refs]
     mark_duplicates(records)
-    ok = [r for r in records if r["status"] == "ok"]
+    ok = [r for r in records if r["status"] == AssetStatus.OK]
 
     files = {"meshes": _pack(executor, ok, norm_stage, out_dir, layout.MESHES_DIR, "meshes",
                              lambda r: 12 * (r["n_vertices"] + r["n_faces"]), config.shard_bytes,
@@ -196,23 +197,23 @@ def run(inputs: list[str], out_dir: str, config: RunConfig, executor=None, *, re
 def _needs_run(stage: StageDir, asset_id: str, retry_failed: bool) -> bool:
     if not stage.done(asset_id):
         return True
-    return retry_failed and stage.read_record(asset_id).get("status") == "failed"
+    return retry_failed and stage.read_record(asset_id).get("status") == AssetStatus.FAILED
 
 
 def _run_sample(executor, records, norm_stage, out_dir, config: RunConfig, retry_failed, progress) -> tuple[list[dict], int]:
     stage = StageDir(out_dir, "sample", config.sample_key(), fmt.SHARD_SCHEMA)
-    ok = [r for r in records if r["status"] == "ok"]
+    ok = [r for r in records if r["status"] == AssetStatus.OK]
     todo = [r["asset_id"] for r in ok if _needs_run(stage, r["asset_id"], retry_failed)]
     for asset_id, result in _tasks(executor, sample_task, todo, norm_stage, stage, config.sample, config.normalize,
                                    key=str, desc="sample", progress=progress):
         if isinstance(result, TaskDied):
-            stage.commit(asset_id, {"status": "failed", "reason": f"sample stage: {result.reason}"}, None)
+            stage.commit(asset_id, {"status": AssetStatus.FAILED, "reason": f"sample stage: {result.reason}"}, None)
     for r in ok:
         rec = stage.read_record(r["asset_id"])
-        if rec["status"] == "failed":
-            r["status"], r["reason"] = "failed", rec["reason"]
+        if rec["status"] == AssetStatus.FAILED:
+            r["status"], r["reason"] = AssetStatus.FAILED, rec["reason"]
         r.update({k: v for k, v in rec.items() if k not in ("status", "reason")})
-    sampled = [r for r in ok if r["status"] == "ok"]
+    sampled = [r for r in ok if r["status"] == AssetStatus.OK]
     shards = _pack(executor, sampled, stage, out_dir, layout.SHARDS_DIR, "shard", lambda r: r["row_bytes"],
                    config.shard_bytes, fmt.SHARD_ROW_GROUP, progress)
     _assign(sampled, shards, "shard_file")
@@ -232,7 +233,7 @@ def _tasks(executor, fn, items, *args, key, desc: str, progress: bool, unit: str
     failed = 0
     with tqdm(total=len(items), desc=desc, unit=unit, dynamic_ncols=True, disable=not progress or not items) as bar:
         for item, result in executor.map_unordered(fn, items, *args, key=key):
-            failed += isinstance(result, TaskDied) or (isinstance(result, dict) and result.get("status") == "failed")
+            failed += isinstance(result, TaskDied) or (isinstance(result, dict) and result.get("status") == AssetStatus.FAILED)
             bar.update(1)
             bar.set_postfix(failed=failed, refresh=False)
             yield item, result
@@ -332,10 +333,10 @@ def _manifest(records: list[dict], files: dict, config: RunConfig) -> dict:
         "files": {k: [{kk: vv for kk, vv in f.items() if not kk.startswith("_")} for f in v] for k, v in files.items()},
         "totals": {
             "assets": len(records),
-            **{s: counts.get(s, 0) for s in ("ok", "failed", "filtered", "duplicate")},
+            **{s: counts.get(s, 0) for s in tuple(AssetStatus)},
             "shards": len(shards), "shard_rows": sum(f["rows"] for f in shards),
             "shard_bytes": sum(f["bytes"] for f in shards),
-            "points": sum(r.get("n_points") or 0 for r in records if r["status"] == "ok" and r.get("shard_file")),
+            "points": sum(r.get("n_points") or 0 for r in records if r["status"] == AssetStatus.OK and r.get("shard_file")),
             "mesh_files": len(files["meshes"]), "mesh_bytes": sum(f["bytes"] for f in files["meshes"]),
         },
     }
@@ -358,7 +359,7 @@ def _remove_unlisted(out_dir: str, files: dict) -> None:
 
 def _summary(records, out_dir, files, wall, executor) -> Summary:
     counts = Counter(r["status"] for r in records)
-    reasons = Counter(_reason_kind(r["reason"]) for r in records if r["status"] == "failed")
+    reasons = Counter(_reason_kind(r["reason"]) for r in records if r["status"] == AssetStatus.FAILED)
     written = sum(f["bytes"] for group in files.values() for f in group)
     cores = getattr(executor, "n_workers", 1)
     compute = sum((r.get("seconds") or 0) + (r.get("sample_seconds") or 0) for r in records)

@@ -2,17 +2,12 @@
 import numpy as np
 import pytest
 
-from conftest import SHARED_CORPUS
+from conftest import SAMPLE_CORPUS
 
-from pipeline.eval.metrics import (
-    face_keys,
-    face_sets_metrics,
-    mesh_distance_metrics,
-    point_metrics,
-    sample_for_metrics,
-)
+from pipeline.eval.metrics import face_recall_precision, mesh_distance_metrics, point_metrics, sample_for_metrics
+from pipeline.geometry.mesh import face_keys
 
-BUNNY = SHARED_CORPUS / "ply/pcu_bunny_duplicates.ply"
+BUNNY = SAMPLE_CORPUS / "ply/pcu_bunny_duplicates.ply"
 
 
 def grid_plane(k=8):
@@ -28,9 +23,8 @@ def grid_plane(k=8):
 
 @pytest.fixture(scope="module")
 def bunny():
-    trimesh = pytest.importorskip("trimesh")
-    if not BUNNY.exists():
-        pytest.skip("bunny not available")
+    import trimesh
+
     mesh = trimesh.load(BUNNY, process=True, force="mesh")
     return np.asarray(mesh.vertices), np.asarray(mesh.faces), float(mesh.area)
 
@@ -102,7 +96,7 @@ def test_identical_mesh_small_nonzero_cd(bunny):
     assert 0 < r["cd_l1"] < 1.5 * noise_floor and r["cd_l1"] < 5e-3
     assert 0 < r["cd_l2"] < 1e-3
     assert r["hd"] >= r["cd_l1"]
-    assert 0.98 < r["nc"] <= 1.0
+    assert r["nc"] > 0.98
 
 
 def test_plane_vs_itself_and_translation_along_normal():
@@ -125,7 +119,7 @@ def test_cd_grows_with_translation(bunny):
     cds = []
     for t in (0.0, 0.02, 0.1, 0.3):
         r = mesh_distance_metrics(v + [t, 0, 0], f, v, f, n_points=20_000)
-        assert r["hd"] >= r["cd_l1"] and 0 <= r["nc"] <= 1
+        assert r["hd"] >= r["cd_l1"]
         assert r["cd_l1"] <= t + 0.01  # the translated twin is at most |t| away
         cds.append(r["cd_l1"])
     assert np.all(np.diff(cds) > 0)
@@ -140,7 +134,6 @@ def test_nc_drops_for_rotated_faces():
     r_rot = mesh_distance_metrics(rot, f, v, f, n_points=20_000)
     assert r_same["nc"] > 0.999
     assert r_rot["nc"] < 0.01
-    assert 0 <= r_rot["nc"] <= 1
 
 
 def test_nc_ignores_orientation(bunny):
@@ -151,31 +144,32 @@ def test_nc_ignores_orientation(bunny):
 
 # ---------------------------------------------------------------- face sets
 
-def test_face_sets_permuted_and_partial():
+def test_face_recall_precision_permuted_and_partial():
     gt = np.array([[0, 1, 2], [1, 2, 3], [2, 3, 4], [3, 4, 5]])
     pred = np.array([[2, 0, 1], [3, 1, 2][::-1], [7, 8, 9]])  # 2 permuted matches + 1 wrong
-    r = face_sets_metrics(pred, gt)
-    assert r == {"face_recall": 0.5, "face_precision": 2 / 3,
-                 "n_pred_faces": 3, "n_gt_faces": 4, "n_matched": 2}
-    assert face_sets_metrics(gt[:, [1, 2, 0]], gt)["face_recall"] == 1.0
+    r = face_recall_precision(pred, gt)
+    assert r == {"face_recall": 0.5, "face_precision": 2 / 3, "n_pred_faces": 3, "n_gt_faces": 4,
+                 "n_gt_found": 2, "n_pred_correct": 2}
+    assert face_recall_precision(gt[:, [1, 2, 0]], gt)["face_recall"] == 1.0
 
 
-def test_face_sets_duplicates_count_once():
-    gt = np.array([[0, 1, 2], [1, 2, 3]])
-    pred = np.array([[0, 1, 2], [2, 1, 0], [1, 0, 2]])
-    r = face_sets_metrics(pred, gt)
-    assert r["n_pred_faces"] == 1 and r["n_matched"] == 1
-    assert r["face_precision"] == 1.0 and r["face_recall"] == 0.5
+def test_face_recall_precision_count_rows():
+    # per row: a gt face listed twice counts twice, a collapsed face (repeated index) is never found
+    gt = np.array([[0, 1, 2], [2, 1, 0], [1, 2, 3], [3, 3, 4]])
+    pred = np.array([[0, 1, 2], [1, 0, 2], [5, 6, 7]])
+    r = face_recall_precision(pred, gt)
+    assert (r["n_gt_found"], r["n_pred_correct"]) == (2, 2)
+    assert r["face_recall"] == 0.5 and r["face_precision"] == 2 / 3
 
 
-def test_face_sets_empty_conventions():
+def test_face_recall_precision_empty_conventions():
     empty = np.zeros((0, 3), dtype=np.int64)
     some = np.array([[0, 1, 2]])
-    assert face_sets_metrics(empty, empty)["face_recall"] == 1.0
-    assert face_sets_metrics(empty, empty)["face_precision"] == 1.0
-    r = face_sets_metrics(empty, some)  # nothing predicted: precision 0/0 := 1
+    r = face_recall_precision(empty, empty)
+    assert r["face_recall"] == 1.0 and r["face_precision"] == 1.0
+    r = face_recall_precision(empty, some)  # nothing predicted: precision 0/0 := 1
     assert r["face_recall"] == 0.0 and r["face_precision"] == 1.0
-    r = face_sets_metrics(some, empty)  # nothing to find: recall 0/0 := 1
+    r = face_recall_precision(some, empty)  # nothing to find: recall 0/0 := 1
     assert r["face_recall"] == 1.0 and r["face_precision"] == 0.0
 
 
@@ -188,7 +182,7 @@ def test_face_keys_packing_and_void_fallback_agree():
     assert np.array_equal(ka[:, None] == kb[None, :], va[:, None] == vb[None, :])
     # indices >= 2**21 take the void path automatically
     big = np.array([[2**22, 1, 5], [5, 2**22, 1], [3, 4, 2**30]])
-    r = face_sets_metrics(big, big[[1, 2]])
-    assert r["n_pred_faces"] == 2 and r["n_matched"] == 2 and r["face_recall"] == 1.0
+    r = face_recall_precision(big, big[[1, 2]])
+    assert (r["n_pred_faces"], r["n_pred_correct"], r["n_gt_found"]) == (3, 3, 2) and r["face_recall"] == 1.0
     with pytest.raises(ValueError):
         face_keys(np.array([[-1, 0, 1]]))

@@ -9,15 +9,15 @@ ROOT = Path(__file__).resolve().parents[2]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from pipeline.geometry import labels, vdf  # noqa: E402
-from conftest import SHARED_CORPUS, load_normalized
+from pipeline.geometry import labels, mesh as mesh_ops, vdf  # noqa: E402
+from conftest import SAMPLE_CORPUS, load_normalized
 
-CORPUS = SHARED_CORPUS
+CORPUS = SAMPLE_CORPUS
 R, L = 128, 3
 F = R << L
 
 
-@pytest.fixture(scope="module", params=["obj/c3d_teapot.obj", "ply/pcu_bunny_duplicates.ply", "stl/trimesh_soup.stl"])
+@pytest.fixture(scope="module", params=["obj/trimesh_chair_model24765.obj", "ply/pcu_bunny_duplicates.ply", "stl/trimesh_soup.stl"])
 def mesh(request):
     return load_normalized(CORPUS / request.param)
 
@@ -92,7 +92,7 @@ def test_merged_topology_laws(mesh):
     mf = oc.vertex_map[f]
     ref = {tuple(sorted(p)) for tri in mf.tolist() for p in ((tri[0], tri[1]), (tri[1], tri[2]), (tri[2], tri[0])) if p[0] != p[1]}
     assert as_set(e) == ref
-    assert np.array_equal(labels.unique_edges(f, n, oc.vertex_map), e)
+    assert np.array_equal(mesh_ops.edges_unique(oc.vertex_map[f], n), e)
     tf = topo.faces
     assert tf.dtype == np.int32 and np.all((tf[:, 0] != tf[:, 1]) & (tf[:, 1] != tf[:, 2]) & (tf[:, 0] != tf[:, 2]))
     assert len(as_set(np.sort(tf, axis=1))) == len(tf)
@@ -123,13 +123,26 @@ def test_active_voxels_contain_vertices_and_points(mesh):
     # the surface alone already covers every point (dense sampling of all triangles)
     surf = labels.linear_keys(labels.active_voxels(v, f, None, R), R)
     assert np.all(np.isin(labels.linear_keys(labels.quantize(p, R), R), surf))
-    # dilation: the 27 splats of the loader's rule are all active
-    act = labels.linear_keys(labels.active_voxels(v, f, p, R), R)
-    d = labels.default_point_dilation(R)
-    assert d == 1 / (4 * R - 1)
-    offs = np.stack(np.meshgrid(*[[-1, 0, 1]] * 3, indexing="ij"), -1).reshape(-1, 3)
-    q = np.clip(p[:2000, None, :].astype(np.float64) + d * offs, -0.5 + 1e-6, 0.5 - 1e-6)
-    assert np.all(np.isin(labels.linear_keys(labels.quantize(q.reshape(-1, 3), R), R), act))
+    # dilation: exactly the surface's voxels plus every voxel the cube of half-size d around a point meets
+    some = p[::8]
+    act = as_set(labels.active_voxels(v, f, some, R))
+    assert act == as_set(labels.active_voxels(v, f, None, R)) | cube_voxels(some, 1 / (4 * R - 1), R)
+
+
+def cube_voxels(points, d, res):
+    """Independent reference of the point splat: voxels [i/res - 0.5, (i+1)/res - 0.5) of the grid that
+    meet the closed cube [p - d, p + d]^3 (indices clipped into the grid), exact rational arithmetic."""
+    out = set()
+    half, dd = Fraction(1, 2), Fraction(d)
+    for p in np.asarray(points, np.float64).tolist():
+        ranges = []
+        for x in map(Fraction, p):
+            lo, hi = x - dd, x + dd  # voxel i meets [lo, hi] iff i/res - 1/2 <= hi and (i+1)/res - 1/2 > lo
+            first = min(max(int((lo + half) * res // 1), 0), res - 1)
+            last = min(max(int((hi + half) * res // 1), 0), res - 1)
+            ranges.append(range(first, last + 1))
+        out.update((i, j, k) for i in ranges[0] for j in ranges[1] for k in ranges[2])
+    return out
 
 
 def test_active_voxels_boundary_points():
@@ -200,7 +213,7 @@ def test_triangle_box_matches_exact_reference():
 
 
 def test_active_voxels_mesh_superset_of_dense_samples_and_tight():
-    v, f = load_normalized(CORPUS / "obj/c3d_teapot.obj")
+    v, f = load_normalized(CORPUS / "obj/trimesh_chair_model24765.obj")
     res = 64
     surf = labels.active_voxels(v, f, None, res)
     keys = labels.linear_keys(surf, res)

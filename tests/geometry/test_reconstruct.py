@@ -3,9 +3,9 @@ import itertools
 import numpy as np
 import pytest
 
-from conftest import SHARED_CORPUS
+from conftest import SAMPLE_CORPUS
 
-from pipeline.eval.metrics import face_sets_metrics
+from pipeline.eval.metrics import face_recall_precision
 from pipeline.geometry.reconstruct import (
     mesh_from_labels,
     orient_like,
@@ -13,8 +13,7 @@ from pipeline.geometry.reconstruct import (
     voxel_centers,
 )
 
-CORPUS = SHARED_CORPUS
-REAL_MESHES = [CORPUS / "obj/c3d_teapot.obj", CORPUS / "ply/pcu_bunny_duplicates.ply"]
+REAL_MESHES = [SAMPLE_CORPUS / "obj/trimesh_chair_model24765.obj", SAMPLE_CORPUS / "ply/pcu_bunny_duplicates.ply"]
 
 
 def brute_force_triangles(edges, n):
@@ -99,13 +98,12 @@ def test_output_sorted_rows_and_lexicographic():
 
 @pytest.mark.parametrize("path", REAL_MESHES, ids=lambda p: p.name)
 def test_real_mesh_faces_are_three_cycles(path):
-    trimesh = pytest.importorskip("trimesh")
-    if not path.exists():
-        pytest.skip(f"{path} not available")
+    import trimesh
+
     mesh = trimesh.load(path, process=True, force="mesh")
     faces = np.asarray(mesh.faces)
     tri = triangles_from_edges(edges_of(faces), len(mesh.vertices))
-    res = face_sets_metrics(tri, faces)
+    res = face_recall_precision(tri, faces)
     print(f"{path.name}: {res}")
     assert res["face_recall"] == 1.0
     assert 0.0 < res["face_precision"] <= 1.0
@@ -117,7 +115,7 @@ def test_real_mesh_faces_are_three_cycles(path):
 def test_open_tetrahedron_has_extra_three_cycle():
     faces = np.array([[0, 2, 1], [0, 1, 3], [1, 2, 3]])  # tetrahedron minus face (0, 2, 3)
     tri = triangles_from_edges(edges_of(faces), 4)
-    res = face_sets_metrics(tri, faces)
+    res = face_recall_precision(tri, faces)
     assert res["face_recall"] == 1.0 and res["face_precision"] == pytest.approx(0.75)
 
 

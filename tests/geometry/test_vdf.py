@@ -11,18 +11,17 @@ ROOT = Path(__file__).resolve().parents[2]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from pipeline.geometry import vdf  # noqa: E402
-from conftest import SHARED_CORPUS, load_normalized
+from pipeline.geometry import mesh, vdf  # noqa: E402
+from conftest import SAMPLE_CORPUS, load_normalized
 
-CORPUS = SHARED_CORPUS
-TEAPOT = CORPUS / "obj/c3d_teapot.obj"
-BUNNY = CORPUS / "ply/pcu_bunny_duplicates.ply"
-SOUP = CORPUS / "stl/trimesh_soup.stl"
+CHAIR = SAMPLE_CORPUS / "obj/trimesh_chair_model24765.obj"
+BUNNY = SAMPLE_CORPUS / "ply/pcu_bunny_duplicates.ply"
+SOUP = SAMPLE_CORPUS / "stl/trimesh_soup.stl"
 
 
 @pytest.fixture(scope="module")
-def teapot():
-    return load_normalized(TEAPOT)
+def chair():
+    return load_normalized(CHAIR)
 
 
 @pytest.fixture(scope="module")
@@ -78,10 +77,10 @@ def group_chi2(counts, areas, n_groups=64, seed=123):
     return stats.chisquare(obs, exp).pvalue
 
 
-def test_area_uniformity_chi2(teapot):
-    v, f = teapot
-    s = vdf.sample_surface(v, f, 200_000, "teapot", 0)
-    areas = vdf.face_areas(v, f)
+def test_area_uniformity_chi2(chair):
+    v, f = chair
+    s = vdf.sample_surface(v, f, 200_000, "chair", 0)
+    areas = mesh.face_areas(v, f)
     assert group_chi2(s.counts, areas) > 1e-3
     # per-face too, over faces whose expectation is >= 5 points
     exp = areas / areas.sum() * s.n_points
@@ -90,9 +89,9 @@ def test_area_uniformity_chi2(teapot):
     assert stats.chisquare(obs, exp[big] * obs.sum() / exp[big].sum()).pvalue > 1e-3
 
 
-def test_non_uniform_sampler_fails_area_check(teapot):
-    v, f = teapot
-    areas = vdf.face_areas(v, f)
+def test_non_uniform_sampler_fails_area_check(chair):
+    v, f = chair
+    areas = mesh.face_areas(v, f)
     rng = np.random.default_rng(0)
     wrong = rng.multinomial(200_000, np.sqrt(areas) / np.sqrt(areas).sum())  # biased towards small faces
     assert group_chi2(wrong, areas) < 1e-3
@@ -108,9 +107,9 @@ def u_marginal_pvalue(u, bins=40):
     return stats.chisquare(obs, np.diff(cdf) * len(u)).pvalue
 
 
-def test_within_face_uniformity(teapot):
-    v, f = teapot
-    s = vdf.sample_surface(v, f, 100_000, "teapot", 1)
+def test_within_face_uniformity(chair):
+    v, f = chair
+    s = vdf.sample_surface(v, f, 100_000, "chair", 1)
     qu, qv = unpack_bary(s.bary)
     u, w = (qu + 0.5) / 2**20, (qv + 0.5) / 2**20
     assert u_marginal_pvalue(u) > 1e-3 and u_marginal_pvalue(w) > 1e-3 and u_marginal_pvalue(1 - u - w) > 1e-3
@@ -150,8 +149,8 @@ def check_geometry(v, f, points, face_index, feats, tol=1e-6):
     assert np.all(np.sort(match, axis=1) == [0, 1, 2])
 
 
-def test_points_on_faces_and_displacements(teapot, soup):
-    for (v, f), name in [(teapot, "teapot"), (soup, "soup")]:
+def test_points_on_faces_and_displacements(chair, soup):
+    for (v, f), name in [(chair, "chair"), (soup, "soup")]:
         s = vdf.sample_surface(v, f, 20_000, name, 0)
         p, fi = vdf.decode_points(v, f, s)
         assert p.dtype == np.float32 and p.shape == (20_000, 3)
@@ -162,22 +161,48 @@ def test_points_on_faces_and_displacements(teapot, soup):
         check_geometry(v, f, p, fi, feats)
 
 
-def test_displacement_order_matches_void_argsort(bunny, teapot):
-    for v, f in (bunny, teapot):
+def lexicographic_corners(v, faces):
+    """Independent reference of the corner order: Python's tuple sort of (x, y, z, index) per face."""
+    out = []
+    for face in np.asarray(faces).tolist():
+        out.append([i for *_, i in sorted((*map(float, v[i]), i) for i in face)])
+    return np.array(out, dtype=np.int64).reshape(-1, 3)
+
+
+def test_corner_order_is_lexicographic_position_then_index(bunny, chair):
+    for v, f in (bunny, chair):
+        corners = mesh.sorted_corners(v, f)
+        assert np.array_equal(corners, lexicographic_corners(v, f))
+        # a strict total order: how a face lists its corners does not matter
+        for perm in ([1, 2, 0], [2, 1, 0], [0, 2, 1]):
+            assert np.array_equal(mesh.sorted_corners(v, f[:, perm]), corners)
+        # the features' displacements follow it: d_k = v[corner k] - p
         s = vdf.sample_surface(v, f, 20_000, "order", 3)
         p, fi = vdf.decode_points(v, f, s)
         feats = vdf.vdf_features(v, f, p, fi)
-        # literal re-implementation of the public loader's rule
-        fv = v[f][fi]  # (K, 3, 3) float32
-        keys = np.ascontiguousarray(fv).view(np.dtype((np.void, 12)))[..., 0]  # (K, 3)
-        order = np.argsort(keys, axis=1)
-        ref = np.take_along_axis(fv, order[:, :, None], axis=1) - p[:, None, :]
+        ref = v[corners[fi]] - p[:, None, :]
         assert np.array_equal(feats[:, 6:15], ref.reshape(-1, 9))
-        assert np.array_equal(vdf.sorted_face_corners(v, f)[fi], np.take_along_axis(f[fi], order, axis=1))
 
 
-def test_fields_are_views(teapot):
-    v, f = teapot
+def test_corner_order_ties_and_signed_zero():
+    # corners 0, 1 share x; 1, 2 share (x, y); 3 and 4 are identical positions (tie -> index); -0.0 == 0.0
+    v = np.array([[0.1, 0.2, 0.0], [0.1, -0.3, 0.4], [0.1, -0.3, -0.4], [0.0, 0.0, 0.0], [-0.0, 0.0, 0.0]], np.float32)
+    f = np.array([[0, 1, 2], [4, 3, 0], [3, 4, 0], [2, 0, 4]])
+    assert mesh.sorted_corners(v, f).tolist() == [[2, 1, 0], [3, 4, 0], [3, 4, 0], [4, 2, 0]]
+    assert np.array_equal(mesh.sorted_corners(v, f), lexicographic_corners(v, f))
+
+
+def test_memcmp_order_is_not_a_position_order():
+    # why we do not copy the public loader: memcmp of little-endian float bytes looks at the lowest
+    # mantissa byte first, so two nearly equal x decide an order that ignores y and z entirely
+    v = np.array([[0.25, 0.0, 0.0], [np.nextafter(np.float32(0.25), np.float32(0)), 0.4, 0.0]], np.float32)
+    keys = np.ascontiguousarray(v).view(np.dtype((np.void, 12)))[:, 0]
+    assert np.argsort(keys).tolist() == [0, 1] and v[0, 0] > v[1, 0]  # bytes say 0 first, positions say 1 first
+    assert mesh.sorted_corners(v, np.array([[0, 1, 1]]))[0, 0] == 1
+
+
+def test_fields_are_views(chair):
+    v, f = chair
     s = vdf.sample_surface(v, f, 5000, "fields", 0)
     p, fi = vdf.decode_points(v, f, s)
     fields = vdf.vdf_fields(v, f, p, fi)
@@ -230,8 +255,8 @@ def test_encoding_layout_and_error_bounds():
     assert err < 4e-6  # 2^-21 per coordinate times edge length <= ~1.7, twice
 
 
-def test_encode_decode_roundtrip_bit_exact(teapot):
-    v, f = teapot
+def test_encode_decode_roundtrip_bit_exact(chair):
+    v, f = chair
     s = vdf.sample_surface(v, f, 30_000, "rt", 2, edge_fraction=0.1)
     enc = s.encode()
     as_bytes = {k: np.asarray(x).tobytes() for k, x in enc.items()}
@@ -265,8 +290,8 @@ def blob_digest(s):
     return hashlib.sha256(s.counts.tobytes() + s.bary.tobytes() + s.edge_counts.tobytes() + s.edge_t.tobytes()).hexdigest()
 
 
-def test_determinism(teapot, tmp_path):
-    v, f = teapot
+def test_determinism(chair, tmp_path):
+    v, f = chair
     a = vdf.sample_surface(v, f, 20_000, "asset-1", 5)
     b = vdf.sample_surface(v, f, 20_000, "asset-1", 5)
     assert blob_digest(a) == blob_digest(b)
@@ -286,21 +311,24 @@ def test_determinism(teapot, tmp_path):
     assert out == blob_digest(a)
 
 
-def test_rng_seed_derivation():
-    d = hashlib.sha256(b"abc:3").digest()
-    ref = np.random.Generator(np.random.PCG64(int.from_bytes(d, "little"))).random(4)
-    assert np.array_equal(vdf.sample_rng("abc", 3).random(4), ref)
+def test_rng_stream_is_pinned():
+    # the documented contract (README: PCG64 seeded by sha256(f"{asset_id}:{seed}")) pinned to the first
+    # draws written down once: any change of the seed derivation or of numpy's PCG64 stream fails here
+    assert vdf.sample_rng("abc", 3).random(4).tolist() == [
+        0.7370874931191476, 0.23498862212394211, 0.7018664901888827, 0.21586226313564083]
+    firsts = {vdf.sample_rng(a, s).random() for a in ("abc", "abd", "ab") for s in (0, 1, 3)}
+    assert len(firsts) == 9
 
 
 # ----------------------------------------------------------------------------- edge mode
 
 
-def test_edge_mode_points_and_triplets(teapot):
-    v, f = teapot
+def test_edge_mode_points_and_triplets(chair):
+    v, f = chair
     k = 40_000
     s = vdf.sample_surface(v, f, k, "edges", 0, edge_fraction=0.25)
     assert s.n_edge == 10_000 and s.n_surface == 30_000 and s.edge_t.nbytes == 3 * 10_000
-    edges = vdf.mesh_edges(f)
+    edges = mesh.edges_unique(f)
     assert np.all(edges[:, 0] < edges[:, 1])
     assert np.all(np.diff(edges[:, 0] * len(v) + edges[:, 1]) > 0)
     assert s.edge_counts.shape == (len(edges),)
@@ -319,10 +347,10 @@ def test_edge_mode_points_and_triplets(teapot):
     recon = ep[:, None, :] + ef[:, 6:15].reshape(-1, 3, 3)
     for end in (a, b):  # both edge endpoints are in the triplet
         assert np.abs(recon - end[:, None, :]).max(-1).min(1).max() <= 1e-6
-    # void-bytes order of the reconstructed triplet
-    tri = np.ascontiguousarray(vdf.edge_triplets(v, f, edges, ei).triplets)
-    order = np.argsort(tri.view(np.dtype((np.void, 12)))[..., 0], axis=1)
-    assert np.all(order == [0, 1, 2])
+    # the triplet is in lexicographic (x, y, z) order
+    tri = vdf.edge_triplets(v, f, edges, ei).triplets
+    key = [tuple(map(tuple, t)) for t in tri[:500].astype(np.float64).tolist()]
+    assert all(list(k) == sorted(k) for k in key)
     assert np.array_equal(ef[:, 6:15], (tri - ep[:, None, :]).reshape(-1, 9))
 
 
@@ -330,10 +358,10 @@ def test_edge_virtual_vertex_rule():
     # two triangles sharing edge (0, 1), one more triangle hanging off edge (1, 2) only
     v = np.array([[0, 0, 0], [0.25, 0, 0], [0.1, 0.2, 0], [0.1, -0.2, 0.1]], np.float32)
     f = np.array([[0, 1, 2], [1, 0, 3]], np.int64)
-    edges = vdf.mesh_edges(f)
+    edges = mesh.edges_unique(f)
     assert edges.tolist() == [[0, 1], [0, 2], [0, 3], [1, 2], [1, 3]]
     et = vdf.edge_triplets(v, f, edges, np.array([0, 3]))
-    n = vdf.face_normals(v, f).astype(np.float64)
+    n = mesh.face_normals(v, f).astype(np.float64)
     shared = et.triplets[0]
     virt = (0.5 * (v[2].astype(np.float64) + v[3])).astype(np.float32)
     assert sorted(map(tuple, shared.tolist())) == sorted(map(tuple, [v[0].tolist(), v[1].tolist(), virt.tolist()]))
@@ -343,5 +371,5 @@ def test_edge_virtual_vertex_rule():
     assert np.allclose(et.normals[1], n[0], atol=1e-7)
     # opposite normals (folded-back duplicate face) fall back to the first face's normal
     f2 = np.array([[0, 1, 2], [1, 0, 2]], np.int64)
-    et2 = vdf.edge_triplets(v, f2, vdf.mesh_edges(f2), np.array([0]))
-    assert np.allclose(et2.normals[0], vdf.face_normals(v, f2)[0], atol=1e-7)
+    et2 = vdf.edge_triplets(v, f2, mesh.edges_unique(f2), np.array([0]))
+    assert np.allclose(et2.normals[0], mesh.face_normals(v, f2)[0], atol=1e-7)

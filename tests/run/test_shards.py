@@ -11,6 +11,7 @@ import pytest
 
 from conftest import SAMPLE_CORPUS, SAMPLE_MANIFEST
 from pipeline.cli import main
+from pipeline.format.codec import decode_row
 from pipeline.process import process_asset
 
 K = 20_000
@@ -48,6 +49,41 @@ def test_rows_decode_to_exactly_what_process_asset_computes(built, tmp_path):
         assert stored["features"].shape == (K, 15) and stored["features"].dtype == np.float32
         assert stored["edges"].max() < len(stored["vertex_voxels_3"])
         assert rec["n_points"] == K and rec["n_vertex_voxels"] == len(stored["vertex_voxels_3"])
+
+
+def independent_features(row):
+    """(K, 15) features of a stored row from its bytes alone, by the README's formulas in plain numpy
+    (none of the pipeline's code): p from the 20-bit barycentrics, n = unit cross(b - a, c - a),
+    d_k = v[corner k] - p with the corners in lexicographic (x, y, z) order, ties by index."""
+    v = np.frombuffer(row["vertices"], "<f4").reshape(-1, 3)
+    f = np.frombuffer(row["faces"], "<i4").reshape(-1, 3).astype(np.int64)
+    counts = np.frombuffer(row["sample_counts"], "<u4")
+    face = np.repeat(np.arange(len(f)), counts)
+    b = np.frombuffer(row["sample_bary"], np.uint8).reshape(-1, 5).astype(np.uint64)
+    word = b[:, 0] | b[:, 1] << 8 | b[:, 2] << 16 | b[:, 3] << 24 | b[:, 4] << 32
+    u = ((word & (2**20 - 1)).astype(np.float64) + 0.5) / 2**20
+    w2 = ((word >> 20).astype(np.float64) + 0.5) / 2**20
+    a_, b_, c_ = (v[f[face, k]].astype(np.float64) for k in range(3))
+    p = ((1 - u - w2)[:, None] * a_ + u[:, None] * b_ + w2[:, None] * c_).astype(np.float32)
+    cross = np.cross(b_ - a_, c_ - a_)
+    n = (cross / np.linalg.norm(cross, axis=1, keepdims=True)).astype(np.float32)
+    corner = f[face]  # (K, 3) -> sort each row by (x, y, z, index)
+    key = [v[corner][:, :, d] for d in (2, 1, 0)]
+    order = np.lexsort((corner, *key), axis=1)
+    corner = np.take_along_axis(corner, order, axis=1)
+    d = v[corner] - p[:, None, :]
+    return np.concatenate([p, n, d.reshape(-1, 9)], axis=1)
+
+
+def test_decoded_features_match_an_independent_formula(built):
+    rows = [r for shard in sorted((built / "shards").iterdir()) for r in pq.read_table(shard).to_pylist()]
+    assert len(rows) == 6
+    for row in rows:
+        got = decode_row(row)["features"]
+        ref = independent_features(row)
+        np.testing.assert_array_equal(got[:, 0:3], ref[:, 0:3], err_msg=row["asset_id"])
+        np.testing.assert_allclose(got[:, 3:6], ref[:, 3:6], atol=1e-6, err_msg=row["asset_id"])
+        np.testing.assert_array_equal(got[:, 6:15], ref[:, 6:15], err_msg=row["asset_id"])
 
 
 def test_show_matches_a_path_source_of_process_asset(built, tmp_path):
