@@ -119,6 +119,108 @@ def cmd_format(args) -> int:
     return 0
 
 
+def cmd_report(args) -> int:
+    from pipeline.report import ReportOptions, build_report
+
+    options = ReportOptions(sample=args.sample, worst=args.worst, seed=args.seed, oracle_points=args.oracle_points)
+    info = build_report(args.dir, args.out, options)
+    print(f"wrote {info['path']}: {info['bytes'] / 2**20:.1f} MiB, {info['images']} images, {info['assets']:,} assets, "
+          f"{info['gallery']} in the gallery, {info['seconds']:.1f} s")
+    if args.screenshot:
+        from pipeline.report.browser import check_page
+
+        check = check_page(args.out, args.screenshot)
+        print(f"chromium: {check.images} images, {len(check.broken)} not decoded, {len(check.console_errors)} console "
+              f"error(s); screenshot {check.screenshot}")
+        for line in check.broken + check.console_errors:
+            print(f"  {line}")
+        return 0 if check.ok else 1
+    return 0
+
+
+# ---- flows (issue 11): heavy imports (torch, lato_model) stay inside the handlers
+
+
+def cmd_train_flow(args) -> int:
+    from lato_model.train.flow import train_flow_from_manifest
+
+    summary = train_flow_from_manifest(args.kind, args.manifest, args.vae, args.out, config=args.config,
+                                       steps=args.steps, batch_size=args.batch_size, resume=args.resume,
+                                       show_progress=not args.quiet, device=args.device)
+    print(f"{summary['kind']} flow: {summary['steps_run']} steps run ({summary['steps']} in all), "
+          f"final loss {summary['final_loss']:.4f}, {summary['sec_per_step']:.2f} s/step; run in {summary['out']}")
+    return 0
+
+
+def _sampler_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("sampler (Euler, rectified flow)")
+    g.add_argument("--steps", type=int, default=25, help="Euler steps per flow (default 25)")
+    g.add_argument("--shift", type=float, default=3.0, help="timestep shift s in t' = s t / (1 + (s - 1) t) (default 3)")
+    g.add_argument("--guidance", type=float, default=3.0, help="classifier-free guidance w on c_v (default 3; 0: off)")
+    g.add_argument("--device", default="cpu", help="torch device (default cpu)")
+
+
+def cmd_generate(args) -> int:
+    from lato_model.flow.generate import generate_command
+
+    return generate_command(args)
+
+
+def cmd_remesh(args) -> int:
+    from lato_model.flow.generate import remesh_command
+
+    return remesh_command(args)
+
+
+def _add_flow_commands(sub) -> None:
+    p = sub.add_parser("train-flow", help="train the structure or the latent (T-voxel) flow on a manifest",
+                       description="Train a rectified flow from a `lato shards` run: `structure` (occupancy of the VAE's "
+                                   "base grid) or `latent` (the frozen VAE's latents on the active voxels, conditioned on "
+                                   "log n_vertices). Writes RUN/config.json, checkpoint.pt and log.csv; --resume continues "
+                                   "exactly.")
+    p.add_argument("kind", choices=("structure", "latent"))
+    p.add_argument("--manifest", required=True, metavar="M", help="manifest.json of a `lato shards` run (or its folder)")
+    p.add_argument("--vae", required=True, metavar="RUN",
+                   help="VAE run folder (its base resolution and levels; the latent flow encodes with it). The "
+                        "structure flow also takes a VAE config name (tiny, compact, paper)")
+    p.add_argument("--out", required=True, metavar="RUN2", help="run folder to write")
+    p.add_argument("--config", default="compact", help="flow config: tiny, compact, paper or a .json (default compact)")
+    p.add_argument("--steps", type=int, default=None, help="optimiser steps in all (default: the config's)")
+    p.add_argument("--batch-size", type=int, default=None, help="assets per step (default: the config's)")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
+    p.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_train_flow)
+
+    p = sub.add_parser("generate", help="generate meshes: structure flow -> latent flow -> VAE decoder -> mesh files",
+                       description="Sample N meshes conditioned on a vertex count and write DIR/generated-XX.obj|glb "
+                                   "plus DIR/generated.jsonl (one JSON object per mesh: mesh, vertices, faces, components, "
+                                   "watertight, seconds, target_vertices, ...).")
+    p.add_argument("--vae", required=True, metavar="RUN")
+    p.add_argument("--structure", required=True, metavar="RUN2", help="structure flow run")
+    p.add_argument("--latent", required=True, metavar="RUN3", help="latent flow run")
+    p.add_argument("--n", type=int, default=4, help="meshes to generate (default 4)")
+    p.add_argument("--vertices", type=int, default=None, help="requested vertex count (default: unconditional)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the first mesh; mesh i uses seed + i (default 0)")
+    p.add_argument("--format", choices=("obj", "glb"), default="obj", help="mesh file format (default obj)")
+    p.add_argument("--out", required=True, metavar="DIR")
+    _sampler_options(p)
+    p.set_defaults(func=cmd_generate)
+
+    p = sub.add_parser("remesh", help="geometry-conditioned generation: a new mesh with about N vertices on an input's shape",
+                       description="Voxelise INPUT (any format `lato normalize` reads) at the VAE's base resolution, "
+                                   "generate T-voxel latents there with the latent flow conditioned on --vertices, decode "
+                                   "with the VAE and write OUT in the input's units. Prints the Chamfer distance to the input.")
+    p.add_argument("input", metavar="INPUT")
+    p.add_argument("--vae", required=True, metavar="RUN")
+    p.add_argument("--latent", required=True, metavar="RUN3", help="latent flow run")
+    p.add_argument("--vertices", type=int, required=True, help="requested vertex count")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True, metavar="OUT", help="output mesh file (.obj or .glb)")
+    _sampler_options(p)
+    p.set_defaults(func=cmd_remesh)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="lato", description="LATO-style mesh dataset pipeline.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -166,6 +268,23 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("format", help="print the on-disk format: every table's columns, types and meaning",
                        description="Print the specification of assets.parquet, meshes/*.parquet and shards/*.parquet.")
     p.set_defaults(func=cmd_format)
+
+    p = sub.add_parser("report", help="one self-contained HTML page about a run: counts, histograms, fidelity, gallery",
+                       description="Write DIR's curation report: counts by status and the commonest failure reasons, "
+                                   "histograms of size, topology and cost, the labels-only oracle's figures and each filter "
+                                   "threshold's effect, the slowest and largest assets, a gallery of a seeded sample plus "
+                                   "the worst by oracle recall, and the run's config and versions. One HTML file, images "
+                                   "inline, no network needed.")
+    p.add_argument("dir", metavar="DIR")
+    p.add_argument("--out", required=True, metavar="HTML", help="the report file to write")
+    p.add_argument("--sample", type=int, default=8, help="gallery: assets drawn at random (default 8)")
+    p.add_argument("--worst", type=int, default=4, help="gallery: more assets, those with the lowest oracle face recall (default 4)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the gallery's draw (default 0)")
+    p.add_argument("--oracle-points", type=int, default=100_000, help="surface points per side for the gallery's Chamfer distances (default 100k)")
+    p.add_argument("--screenshot", metavar="PNG", default=None,
+                   help="also open the report in headless Chromium, check every image decoded and no console error, "
+                        "and save a full-page screenshot (needs Debian's chromium and chromium-driver); exit 1 if a check fails")
+    p.set_defaults(func=cmd_report)
 
     p = sub.add_parser("show", help="write one asset's arrays to an .npz file",
                        description="Write the arrays of ASSET_ID in DIR (vertices, faces, and what later stages stored) to an .npz.")
