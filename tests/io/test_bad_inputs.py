@@ -9,7 +9,7 @@ import time
 import numpy as np
 import pytest
 
-from conftest import SAMPLE_CORPUS, tetrahedron, write_obj, write_off
+from conftest import SAMPLE_CORPUS, TEST_DATA, tetrahedron, write_obj, write_off
 from pipeline.cli import EXIT_ASSETS_FAILED, main
 from pipeline.errors import AssetError
 from pipeline.run.guard import GuardLimits, run_guarded
@@ -73,9 +73,9 @@ def test_malformed_obj_keeps_its_valid_faces(corpus):
     assert record["n_faces"] == 8 and len(mesh.faces) == 8
 
 
-def test_point_clouds_have_no_faces(corpus):
-    failed(corpus / "obj/trimesh_obj_points.obj", "no triangle faces", "point cloud")
-    failed(corpus / "ply/pcu_duplicated_pcloud.ply", "no triangle faces")
+def test_point_clouds_have_no_faces():
+    failed(SAMPLE_CORPUS / "broken/trimesh_obj_points.obj", "no triangle faces", "point cloud")
+    failed(TEST_DATA / "ply/pcu_duplicated_pcloud.ply", "no triangle faces")
 
 
 def test_nan_vertices(tmp_path):
@@ -98,14 +98,14 @@ def test_face_indices_out_of_range(tmp_path):
     assert record["status"] == "ok" and record["removed_out_of_range_faces"] == 1 and record["n_faces"] == 4
 
 
-def test_empty_scene(corpus):
-    failed(corpus / "glb/trimesh_empty_nodes.glb", "empty scene")
+def test_empty_scene():
+    failed(TEST_DATA / "glb/trimesh_empty_nodes.glb", "empty scene")
 
 
-def test_extension_lies(tmp_path, corpus):
+def test_extension_lies(tmp_path):
     # a real PLY named .obj is read as PLY and says so
     p = tmp_path / "bunny.obj"
-    shutil.copy(corpus / "ply/pcu_bunny_duplicates.ply", p)
+    shutil.copy(SAMPLE_CORPUS / "ply/pcu_bunny_duplicates.ply", p)
     record, _ = run_one(p)
     assert record["status"] == "ok" and record["format"] == "ply"
     # a PNG named .glb fails with what it really is
@@ -114,8 +114,8 @@ def test_extension_lies(tmp_path, corpus):
     failed(q, "bad GLB magic", "PNG image")
 
 
-def test_mesh_over_face_limit_is_filtered(corpus):
-    record, mesh = run_one(corpus / "ply/pcu_bunny_duplicates.ply", max_faces=1000)
+def test_mesh_over_face_limit_is_filtered():
+    record, mesh = run_one(SAMPLE_CORPUS / "ply/pcu_bunny_duplicates.ply", max_faces=1000)
     assert record["status"] == "filtered" and mesh is None
     assert record["reason"].startswith("max_faces: 5766 faces")
 
@@ -172,8 +172,8 @@ def test_size_guard(tmp_path):
     assert "--max-bytes" in record["reason"]
 
 
-def test_oversized_header_fails_cleanly(corpus):
-    failed(corpus / "off/broken_assimp_OutOfMemory.off", "OFF header declares 353535235358 vertices")
+def test_oversized_header_fails_cleanly():
+    failed(SAMPLE_CORPUS / "broken/broken_assimp_OutOfMemory.off", "OFF header declares 353535235358 vertices")
 
 
 def _hang(*_, **__):
