@@ -8,8 +8,10 @@ input order, because "duplicate of the first" needs the global order.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
+import stat
 import time
 from dataclasses import asdict, dataclass
 
@@ -52,14 +54,16 @@ def preload() -> None:
 
 def normalize_asset(ref: AssetRef, config: NormalizeConfig) -> tuple[dict, CleanMesh | None]:
     """The asset's record (see ``pipeline.format.ASSETS_SCHEMA``) and its clean mesh when ok."""
-    record = {"asset_id": ref.asset_id, "source": ref.source, "path": ref.path, "license": ref.license,
-              "uid": ref.uid, "input_index": ref.input_index}
     start = time.perf_counter()
+    digest = "" if ref.error else _digest(ref.path, config.max_bytes)
+    asset_id = ref.asset_id or (digest[:32] if digest else "unread-" + hashlib.sha256(ref.path.encode("utf-8", "surrogatepass")).hexdigest()[:24])
+    record = {"asset_id": asset_id, "source": ref.source, "path": ref.path, "license": ref.license,
+              "uid": ref.uid, "input_index": ref.input_index}
     mesh = None
     try:
         if ref.error:
             raise AssetError(ref.error)
-        info, mesh = run_guarded(_normalize_work, ref.path, config, limits=config.limits())
+        info, mesh = run_guarded(_normalize_work, ref.path, digest, config, limits=config.limits())
         record.update(info)
         rule = filter_rule(info, config)
         record["status"], record["reason"] = (AssetStatus.FILTERED, rule) if rule else (AssetStatus.OK, "")
@@ -85,9 +89,20 @@ def filter_rule(info: dict, config: NormalizeConfig) -> str:
     return ""
 
 
-def _normalize_work(path: str, config: NormalizeConfig) -> tuple[dict, CleanMesh]:
+def _digest(path: str, max_bytes: int) -> str:
+    """sha256 of a regular file within the size guard ('' otherwise: load_asset then says why)."""
+    try:
+        st = os.stat(path)
+        if not stat.S_ISREG(st.st_mode) or st.st_size > max_bytes:
+            return ""
+        return file_digest(path)
+    except OSError:
+        return ""
+
+
+def _normalize_work(path: str, digest: str, config: NormalizeConfig) -> tuple[dict, CleanMesh]:
     raw = load_asset(path, max_bytes=config.max_bytes)  # the size guard runs before any read
-    info = {"format": raw.format, "source_sha256": file_digest(path), "source_bytes": os.path.getsize(path),
+    info = {"format": raw.format, "source_sha256": digest or file_digest(path), "source_bytes": os.path.getsize(path),
             "n_geometries": raw.n_geometries, "n_instances": raw.n_instances,
             "skipped_primitives": json.dumps(raw.skipped_primitives, sort_keys=True)}
     if len(raw.faces) > 4 * config.max_faces:  # far over the limit: skip the expensive steps

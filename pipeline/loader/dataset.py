@@ -1,0 +1,216 @@
+"""``StreamingMeshDataset``: a torch IterableDataset over a run's manifest (local or fsspec URL)."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import torch
+from torch.utils.data import IterableDataset, get_worker_info
+
+from pipeline.format.manifest import Manifest, load_manifest
+from pipeline.loader.items import ItemOptions, build_item
+from pipeline.loader.order import epoch_order, rank_positions, worker_positions
+from pipeline.loader.shards import LoaderError, ShardError, ShardReader, row_group_sizes, table_rows
+
+ON_ERROR = ("raise", "skip")
+_ORDER_KEYS = ("seed", "shuffle", "block_row_groups", "shuffle_window", "num_samples")
+
+
+class StreamingMeshDataset(IterableDataset):
+    """Items of every asset of a ``lato shards`` run, streamed from its shards.
+
+    manifest: path or URL of ``manifest.json`` (or of its folder); ``storage_options`` go to fsspec.
+    seed, shuffle, block_row_groups, shuffle_window: the epoch order (``pipeline.loader.order``);
+        ``shuffle=False`` gives manifest order.
+    rank, world_size: this process's share; default from ``torch.distributed`` when initialised,
+        else 0 and 1. drop_last: every rank gets the same count (the tail is dropped) when True;
+        when False (default) some ranks get one item fewer.
+    batch_size: the DataLoader's batch size; each rank's items go to its DataLoader workers in
+        chunks of this size (``MeshDataLoader`` sets it), so batches come out in the global order.
+    points_per_asset, base_resolution, levels, feature_layout, resample, n_knn, n_random, augment:
+        read-time options (``pipeline.loader.items``).
+    verify: sha256 of each shard against the manifest on its first open in a process.
+    on_error: "raise" (a LoaderError naming the file or asset) or "skip" (warn, count in ``stats``).
+
+    Memory: a worker holds the rows it still has to yield from the row groups it has read; with
+    the block order that is at most about ``block_row_groups * 4 + shuffle_window`` rows divided
+    by the number of consumers (ranks x workers), plus one row group being read.
+    """
+
+    def __init__(self, manifest: str | Manifest, *, seed: int = 0, shuffle: bool = True, rank: int | None = None,
+                 world_size: int | None = None, drop_last: bool = False, batch_size: int = 1,
+                 points_per_asset: int | None = None, base_resolution: int | None = None, levels: int | None = None,
+                 feature_layout: str = "lato", resample: bool = False, n_knn: int = 8, n_random: int = 8,
+                 augment: bool = False, verify: bool = True, on_error: str = "raise",
+                 storage_options: dict | None = None, block_row_groups: int = 8, shuffle_window: int = 16):
+        super().__init__()
+        self.manifest = manifest if isinstance(manifest, Manifest) else load_manifest(manifest, storage_options)
+        if on_error not in ON_ERROR:
+            raise ValueError(f"on_error must be one of {ON_ERROR}, got {on_error!r}")
+        if block_row_groups < 1 or shuffle_window < 0 or batch_size < 1:
+            raise ValueError("block_row_groups and batch_size must be >= 1, shuffle_window >= 0")
+        sample = self.manifest.sample_config
+        if sample is None or not self.manifest.shards:
+            raise LoaderError(f"{self.manifest.location}: the run has no shards (a normalize-only run, or no ok asset)")
+        self.options = ItemOptions(points_per_asset=points_per_asset, base_resolution=base_resolution, levels=levels,
+                                   feature_layout=feature_layout, resample=resample, n_knn=n_knn, n_random=n_random,
+                                   augment=augment, n_points=int(sample.get("n_points") or 0),
+                                   edge_fraction=float(sample.get("edge_fraction") or 0.0))
+        if not resample and sample.get("samples") is False:
+            raise LoaderError(f"{self.manifest.location}: shards were written with --no-samples; pass resample=True")
+        self.seed, self.shuffle, self.drop_last = int(seed), bool(shuffle), bool(drop_last)
+        self.block_row_groups, self.shuffle_window = int(block_row_groups), int(shuffle_window)
+        self.batch_size = int(batch_size)
+        self._rank, self._world = rank, world_size
+        self.verify, self.on_error = verify, on_error
+        self.storage_options = dict(storage_options or {})
+        self._reader = ShardReader(self.manifest, self.storage_options, verify)
+        sizes = [row_group_sizes(e, self.manifest.location) for e in self.manifest.shards]
+        self._rg_sizes = np.concatenate(sizes) if sizes else np.zeros(0, np.int64)
+        self._rg_shard = np.concatenate([np.full(len(s), i) for i, s in enumerate(sizes)])
+        self._rg_local = np.concatenate([np.arange(len(s)) for s in sizes])
+        self._rg_start = np.concatenate([[0], np.cumsum(self._rg_sizes)])
+        self.num_samples = int(self._rg_start[-1])
+        self.epoch, self._start, self._consumed = 0, 0, 0
+        self.stats = {"items": 0, "skipped_items": 0, "skipped_shards": 0, "max_rows_held": 0}
+
+    # ----------------------------------------------------------------- rank and worker
+
+    @property
+    def rank(self) -> int:
+        if self._rank is not None:
+            return int(self._rank)
+        return torch.distributed.get_rank() if _dist_ready() else 0
+
+    @property
+    def world_size(self) -> int:
+        if self._world is not None:
+            return int(self._world)
+        return torch.distributed.get_world_size() if _dist_ready() else 1
+
+    # ----------------------------------------------------------------- state
+
+    def _position(self) -> int:
+        return min(self._start + self._consumed * self.world_size, self.num_samples)
+
+    def _normalize(self) -> None:
+        """Fold consumed items into the start; a finished epoch becomes the next epoch's start."""
+        pos = self._position()
+        if pos >= self.num_samples:
+            self.epoch, pos = self.epoch + 1, 0
+        self._start, self._consumed = pos, 0
+
+    def set_epoch(self, epoch: int) -> None:
+        """Start ``epoch`` (from its beginning, unless a loaded state is mid-way through it)."""
+        self._normalize()
+        if int(epoch) != self.epoch:
+            self.epoch, self._start, self._consumed = int(epoch), 0, 0
+
+    def state_dict(self) -> dict:
+        """``{seed, epoch, sample_in_epoch, ...}``: sample_in_epoch global samples of the epoch are
+        consumed (this rank's count times the world size). Resumes at any world size."""
+        pos = self._position()
+        epoch = self.epoch
+        if pos >= self.num_samples:
+            epoch, pos = epoch + 1, 0
+        return {"epoch": epoch, "sample_in_epoch": pos, "seed": self.seed, "shuffle": self.shuffle,
+                "block_row_groups": self.block_row_groups, "shuffle_window": self.shuffle_window,
+                "num_samples": self.num_samples}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Continue from a ``state_dict()`` (of this dataset with any world size or worker count)."""
+        for key in _ORDER_KEYS:
+            if key in state and state[key] != self.state_dict()[key]:
+                raise ValueError(f"state was saved with {key}={state[key]!r}, this dataset has "
+                                 f"{self.state_dict()[key]!r}: build it with the same ordering options")
+        pos = int(state["sample_in_epoch"])
+        if not 0 <= pos <= self.num_samples:
+            raise ValueError(f"sample_in_epoch {pos} is outside [0, {self.num_samples}]")
+        self.epoch, self._start, self._consumed = int(state["epoch"]), pos, 0
+
+    def _advance(self, n_items: int) -> None:
+        """Count ``n_items`` consumed on this rank (``MeshDataLoader`` calls it with workers)."""
+        self._consumed += int(n_items)
+
+    # ----------------------------------------------------------------- iteration
+
+    def order(self, epoch: int | None = None) -> np.ndarray:
+        """(N,) asset indices (manifest order) of ``epoch``'s global order."""
+        return epoch_order(self._rg_sizes, seed=self.seed, epoch=self.epoch if epoch is None else epoch,
+                           shuffle=self.shuffle, block_row_groups=self.block_row_groups,
+                           shuffle_window=self.shuffle_window)
+
+    def _my_assets(self) -> np.ndarray:
+        positions = rank_positions(self.num_samples, self._start, self.rank, self.world_size, self.drop_last)
+        info = get_worker_info()
+        if info is not None:
+            positions = worker_positions(positions, info.id, info.num_workers, self.batch_size)
+        return self.order()[positions]
+
+    def __len__(self) -> int:
+        """Items this rank yields in the current epoch from the current position."""
+        return len(rank_positions(self.num_samples, self._start, self.rank, self.world_size, self.drop_last))
+
+    def __iter__(self):
+        self._normalize()
+        epoch = self.epoch
+        assets = self._my_assets()
+        owner = get_worker_info() is None  # counts its own items (no DataLoader workers)
+        for item in self._items(assets, epoch):
+            if owner:
+                self._consumed += 1
+            yield item
+
+    def _items(self, assets: np.ndarray, epoch: int):
+        rg_of = np.searchsorted(self._rg_start, assets, side="right") - 1
+        pending: dict[int, list[int]] = {}
+        for a, g in zip(assets.tolist(), rg_of.tolist()):
+            pending.setdefault(g, []).append(a)
+        held: dict[int, dict] = {}
+        bad_shards: set[int] = set()
+        columns = self.options.columns()
+        for a, g in zip(assets.tolist(), rg_of.tolist()):
+            shard = int(self._rg_shard[g])
+            if shard in bad_shards:
+                self.stats["skipped_items"] += 1
+                continue
+            if a not in held:
+                try:
+                    held.update(self._read(g, pending.pop(g), columns))
+                except ShardError as err:
+                    if self.on_error == "raise":
+                        raise
+                    bad_shards.add(shard)
+                    self.stats["skipped_shards"] += 1
+                    self.stats["skipped_items"] += 1
+                    warnings.warn(f"skipping {err}", stacklevel=2)
+                    continue
+                self.stats["max_rows_held"] = max(self.stats["max_rows_held"], len(held))
+            row = held.pop(a)
+            try:
+                item = build_item(row, self.options, self.seed, epoch)
+            except (ValueError, IndexError) as err:
+                msg = f"shard {self.manifest.url(self.manifest.shards[shard])}, asset {row.get('asset_id')}: {err}"
+                if self.on_error == "raise":
+                    raise LoaderError(msg) from err
+                self.stats["skipped_items"] += 1
+                warnings.warn(f"skipping {msg}", stacklevel=2)
+                continue
+            self.stats["items"] += 1
+            yield item
+
+    def _read(self, g: int, wanted: list[int], columns: list[str]) -> dict[int, dict]:
+        """Rows ``wanted`` (asset indices) of global row group ``g``, copied out of the group when
+        only some are needed so the rest of it is freed."""
+        table = self._reader.read_row_group(int(self._rg_shard[g]), int(self._rg_local[g]), columns)
+        local = [a - int(self._rg_start[g]) for a in wanted]
+        if len(local) < table.num_rows:
+            table = table.take(local)
+            local = list(range(len(local)))
+        rows = table_rows(table)
+        return {a: rows[i] for a, i in zip(wanted, local)}
+
+
+def _dist_ready() -> bool:
+    return torch.distributed.is_available() and torch.distributed.is_initialized()

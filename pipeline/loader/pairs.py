@@ -1,0 +1,98 @@
+"""Connection-head training pairs, sampled as the paper does (section 3.3): every ground-truth edge
+as a positive, and per vertex ``n_knn`` nearby non-edges and ``n_random`` random non-edges."""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+from pipeline.geometry.arrays import sorted_unique
+
+
+def _keys(i: np.ndarray, j: np.ndarray, n: int) -> np.ndarray:
+    lo, hi = np.minimum(i, j), np.maximum(i, j)
+    return lo.astype(np.int64) * n + hi
+
+
+def sample_pairs(coords: np.ndarray, edges: np.ndarray, n_knn: int, n_random: int,
+                 rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Candidate vertex pairs and their labels.
+
+    coords: (n, 3) int vertex voxel coordinates (distinct); edges: (E, 2) int (i < j, unique).
+    Per vertex: ``n_knn`` pairs drawn at random from its ``2 * n_knn`` nearest other vertices
+    (Euclidean on the voxel grid; edges among them skipped), and ``n_random`` vertices drawn
+    uniformly (self and edges skipped, so a vertex may get fewer). Returns pairs (P, 2) int64
+    with i < j, unique and sorted, and labels (P,) float32, 1 for edges. Every edge is included.
+    """
+    n = len(coords)
+    edges = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+    ekeys = np.sort(_keys(edges[:, 0], edges[:, 1], max(n, 1)))
+    if n < 2:
+        return edges.copy(), np.ones(len(edges), np.float32)
+    cand = [ekeys]
+    if n_knn > 0:
+        cand.append(_knn_keys(coords, ekeys, n_knn, rng))
+    if n_random > 0:
+        src = np.repeat(np.arange(n, dtype=np.int64), n_random)
+        dst = rng.integers(0, n - 1, size=len(src))
+        dst += dst >= src  # uniform over the other vertices
+        cand.append(_keys(src, dst, n))
+    keys = sorted_unique(np.concatenate(cand))
+    labels = np.zeros(len(keys), np.float32)
+    if len(ekeys):
+        pos = np.searchsorted(keys, ekeys)
+        labels[pos] = 1.0
+    return np.stack([keys // n, keys % n], axis=1), labels
+
+
+def _knn_keys(coords: np.ndarray, ekeys: np.ndarray, n_knn: int, rng: np.random.Generator) -> np.ndarray:
+    from scipy.spatial import cKDTree
+
+    n = len(coords)
+    pool = min(2 * n_knn, n - 1)
+    pts = np.asarray(coords, dtype=np.float64)
+    _, nbr = cKDTree(pts).query(pts, k=pool + 1)
+    nbr = nbr[:, 1:].astype(np.int64)  # column 0 is the vertex itself (coordinates are distinct)
+    src = np.broadcast_to(np.arange(n, dtype=np.int64)[:, None], nbr.shape)
+    keys = _keys(src, nbr, n)
+    is_edge = _member(keys, ekeys)
+    score = rng.random(keys.shape)
+    return _pick(keys, score, is_edge, n_knn)
+
+
+@numba.njit(cache=True, nogil=True)
+def _pick(keys, score, is_edge, k):
+    """Per row, the ``k`` keys of lowest score that are not edges (all of them when fewer)."""
+    n, m = keys.shape
+    out = np.empty(n * k, np.int64)
+    taken = 0
+    sel = np.empty(k, np.int64)
+    for i in range(n):
+        c = 0
+        for j in range(m):  # insertion into the k best so far
+            if is_edge[i, j]:
+                continue
+            s = score[i, j]
+            if c < k:
+                t = c
+                c += 1
+            elif s < score[i, sel[k - 1]]:
+                t = k - 1
+            else:
+                continue
+            while t > 0 and score[i, sel[t - 1]] > s:
+                sel[t] = sel[t - 1]
+                t -= 1
+            sel[t] = j
+        for t in range(c):
+            out[taken] = keys[i, sel[t]]
+            taken += 1
+    return out[:taken]
+
+
+def _member(keys: np.ndarray, sorted_keys: np.ndarray) -> np.ndarray:
+    """keys (any shape) in ``sorted_keys`` (ascending)."""
+    if not len(sorted_keys):
+        return np.zeros(keys.shape, bool)
+    pos = np.minimum(np.searchsorted(sorted_keys, keys), len(sorted_keys) - 1)
+    return sorted_keys[pos] == keys
