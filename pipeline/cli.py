@@ -73,7 +73,8 @@ def cmd_shards(args) -> int:
     from pipeline.format.codec import SampleConfig
 
     sample = SampleConfig(n_points=args.points, seed=args.seed, base_resolution=args.resolution, levels=args.levels,
-                          edge_fraction=args.edge_fraction, edge_voxels=args.edge_voxels)
+                          edge_fraction=args.edge_fraction, edge_voxels=args.edge_voxels,
+                          samples=not args.no_samples)
     return _run(args, sample)
 
 
@@ -164,6 +165,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--levels", type=int, default=3, help="octree levels L; finest grid R*2^L (default 3)")
     g.add_argument("--edge-fraction", type=float, default=0.0, help="fraction of points sampled on edges (default 0; LATO's edge mode uses 0.2)")
     g.add_argument("--edge-voxels", action="store_true", help="also store the explicit edge-voxel labels per level")
+    g.add_argument("--no-samples", action="store_true",
+                   help="store mesh and labels only, no VDF samples (about 100x smaller at K = 819,200); "
+                        "train with StreamingMeshDataset(resample=True), which draws --points points per epoch")
     _add_normalize_options(p)
     _add_run_options(p, default_workers=None)
     p.set_defaults(func=cmd_shards)

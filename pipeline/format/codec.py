@@ -26,6 +26,7 @@ class SampleConfig:
     levels: int = labels.DEFAULT_LEVELS
     edge_fraction: float = 0.0  # the public loader's edge-focused mode uses 0.2
     edge_voxels: bool = False  # also store the explicit vertex-edge voxel labels (paper's ablation)
+    samples: bool = True  # False (`--no-samples`): mesh and labels only; the loader draws points (resample=True)
     point_dilation: float | None = None  # None: the public loader's 1 / (4R - 1)
 
     def __post_init__(self):
@@ -37,7 +38,10 @@ class SampleConfig:
             raise ValueError("base_resolution * 2**levels must be at most 65536 (voxels are stored as uint16)")
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        d = asdict(self)
+        if d["samples"]:  # left out when on, so runs made before the option keep their config hash
+            del d["samples"]
+        return d
 
 
 _WARM = []
@@ -58,7 +62,8 @@ def warm_up() -> None:
 def compute(vertices: np.ndarray, faces: np.ndarray, asset_id: str, config: SampleConfig, features: bool = False) -> dict:
     """Samples + labels of one clean mesh: the stored parts, the decoded points, and the (K, 15)
     features when asked (the stored row does not need them)."""
-    samples = vdf.sample_surface(vertices, faces, config.n_points, asset_id, config.seed, config.edge_fraction)
+    n_points = config.n_points if config.samples else 0
+    samples = vdf.sample_surface(vertices, faces, n_points, asset_id, config.seed, config.edge_fraction)
     if features:
         points, feats = vdf.sample_features(vertices, faces, samples)
     else:

@@ -100,7 +100,7 @@ MESHES_SCHEMA = pa.schema([pa.field(n, t) for n, t, _ in _MESH_FIELDS], metadata
 # Features are not stored: ``pipeline.format.codec.decode_row`` recomputes them exactly from these.
 
 _SHARD_FIELDS = _MESH_FIELDS + [
-    ("n_points", pa.int64(), "K = n_surface_points + n_edge_points"),
+    ("n_points", pa.int64(), "K = n_surface_points + n_edge_points; 0 in a --no-samples run (mesh and labels only)"),
     ("n_surface_points", pa.int64(), "K_s, points drawn uniformly by area"),
     ("n_edge_points", pa.int64(), "K_e, points drawn on edges by length (edge-focused mode; 0 when off)"),
     ("seed", pa.int64(), "sampling seed; the RNG is PCG64 seeded by sha256(f'{asset_id}:{seed}')"),
@@ -111,7 +111,7 @@ _SHARD_FIELDS = _MESH_FIELDS + [
     ("edge_sample_counts", pa.binary(), "blob (E_mesh,) <u4: edge points per unique mesh edge (sorted (i<j) pairs); empty when off"),
     ("edge_sample_t", pa.binary(), "blob (K_e * 3,) u1: 24-bit LE q; t = (q + 0.5) / 2^24; p = (1-t)*a + t*b"),
     ("n_active_voxels", pa.int64(), "A"),
-    ("active_voxels", pa.binary(), "blob (A, 3) <u2: voxels at R met by the surface (exact triangle-box test) or by a sample point dilated by 1/(4R-1); lexicographic"),
+    ("active_voxels", pa.binary(), "blob (A, 3) <u2: voxels at R met by the surface (exact triangle-box test) or by a sample point dilated by 1/(4R-1) (a --no-samples run: the surface and vertex voxels only); lexicographic"),
     ("n_vertex_voxels", pa.int64(), "n_L, merged vertices"),
     ("vertex_voxels", pa.binary(), "blob (n_L, 3) <u2: finest-level vertex voxels q = clip(floor((v + 0.5) R 2^L), 0, R 2^L - 1), unique, lexicographic; level l = unique(q >> (L - l)) is derived on read"),
     ("n_edges", pa.int64(), "E"),

@@ -507,3 +507,69 @@ def sample_features(vertices, faces, samples: SurfaceSamples) -> tuple[np.ndarra
     epts, eidx = decode_edge_points(vertices, faces, samples, edges)
     feats[k_s:] = edge_vdf_features(vertices, faces, epts, eidx, edges)
     return np.concatenate([pts, epts]), feats
+
+
+# ----------------------------------------------------------------------------- decoding a subset
+
+
+@numba.njit(cache=True, nogil=True)
+def _decode_surface_at(vertices, faces, counts, blob, index, out_points, out_face):
+    """``_decode_surface`` for the points ``index`` (sorted ascending) only: same arithmetic."""
+    inv = 1.0 / _BARY_SCALE
+    mask = np.uint64(_BARY_MAX)
+    f = -1
+    end = np.int64(0)
+    for t in range(index.shape[0]):
+        p = np.int64(index[t])
+        while p >= end:
+            f += 1
+            end += np.int64(counts[f])
+        i, j, k = faces[f, 0], faces[f, 1], faces[f, 2]
+        o = 5 * p
+        word = np.uint64(0)
+        for b in range(5):
+            word |= np.uint64(blob[o + b]) << np.uint64(8 * b)
+        u = (np.float64(word & mask) + 0.5) * inv
+        v = (np.float64(word >> np.uint64(20)) + 0.5) * inv
+        w = 1.0 - u - v
+        for d in range(3):
+            out_points[t, d] = np.float32(
+                w * np.float64(vertices[i, d]) + u * np.float64(vertices[j, d]) + v * np.float64(vertices[k, d])
+            )
+        out_face[t] = f
+
+
+def decode_points_at(vertices, faces, samples: SurfaceSamples, index) -> tuple[np.ndarray, np.ndarray]:
+    """Rows ``index`` (k,) of ``decode_points``: points (k, 3) float32 and face ids (k,), decoding
+    only those points (cost O(M + k), not O(K)). ``index`` must be sorted ascending, < K_s."""
+    v, f = _as_vertices(vertices), _as_faces(faces)
+    idx = np.ascontiguousarray(index, dtype=np.int64).ravel()
+    if samples.counts.shape[0] != f.shape[0]:
+        raise ValueError("samples were drawn on a mesh with a different face count")
+    if len(idx) and (idx[0] < 0 or idx[-1] >= samples.n_surface or np.any(idx[1:] < idx[:-1])):
+        raise ValueError(f"index must be sorted ascending within [0, {samples.n_surface})")
+    pts = np.empty((len(idx), 3), np.float32)
+    fidx = np.empty(len(idx), _index_dtype(f.shape[0]))
+    if len(idx):
+        _decode_surface_at(v, f, samples.counts, samples.bary, idx, pts, fidx)
+    return pts, fidx
+
+
+def sample_features_at(vertices, faces, samples: SurfaceSamples, index) -> tuple[np.ndarray, np.ndarray]:
+    """Rows ``index`` (k,) (sorted ascending, < K) of ``sample_features``: points (k, 3) and
+    features (k, 15) float32, bit-identical, decoding only the chosen surface points (edge points,
+    rows >= K_s, are decoded in full and then selected)."""
+    idx = np.ascontiguousarray(index, dtype=np.int64).ravel()
+    k_s = samples.n_surface
+    cut = int(np.searchsorted(idx, k_s))
+    pts, fidx = decode_points_at(vertices, faces, samples, idx[:cut])
+    feats = np.empty((len(idx), N_FEATURES), np.float32)
+    vdf_features(vertices, faces, pts, fidx, out=feats[:cut])
+    if cut == len(idx):
+        return pts, feats
+    if idx[-1] >= k_s + samples.n_edge:
+        raise ValueError(f"index must be below K = {k_s + samples.n_edge}")
+    epts, eidx = decode_edge_points(vertices, faces, samples)
+    sel = idx[cut:] - k_s
+    feats[cut:] = edge_vdf_features(vertices, faces, epts[sel], eidx[sel])
+    return np.concatenate([pts, epts[sel]]), feats

@@ -370,5 +370,7 @@ def _summary(records, out_dir, files, wall, executor) -> Summary:
     shards = files.get("shards")
     if shards:
         points = sum(r.get("n_points") or 0 for r in records if r.get("shard_file"))
-        timing["shard bytes per point"] = round(sum(f["bytes"] for f in shards) / max(points, 1), 3)
+        if points:  # a --no-samples run stores none
+            timing["shard bytes per point"] = round(sum(f["bytes"] for f in shards) / points, 3)
+        timing["shard bytes per asset"] = round(sum(f["bytes"] for f in shards) / max(sum(f["rows"] for f in shards), 1))
     return Summary(counts=counts, reasons=reasons, bytes_written=written, out_dir=out_dir, timing=timing)
