@@ -139,6 +139,97 @@ def cmd_report(args) -> int:
     return 0
 
 
+# ---- flows (issue 11): heavy imports (torch, lato_model) stay inside the handlers
+
+
+def cmd_train_flow(args) -> int:
+    from lato_model.train.flow import train_flow_from_manifest
+
+    summary = train_flow_from_manifest(args.kind, args.manifest, args.vae, args.out, config=args.config,
+                                       steps=args.steps, batch_size=args.batch_size, resume=args.resume,
+                                       show_progress=not args.quiet, device=args.device)
+    print(f"{summary['kind']} flow: {summary['steps_run']} steps run ({summary['steps']} in all), "
+          f"final loss {summary['final_loss']:.4f}, {summary['sec_per_step']:.2f} s/step; run in {summary['out']}")
+    return 0
+
+
+def _sampler_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("sampler (Euler, rectified flow)")
+    g.add_argument("--steps", type=int, default=25, help="Euler steps per flow (default 25)")
+    g.add_argument("--shift", type=float, default=3.0, help="timestep shift s in t' = s t / (1 + (s - 1) t) (default 3)")
+    g.add_argument("--guidance", type=float, default=3.0, help="classifier-free guidance w on c_v (default 3; 0: off)")
+    g.add_argument("--device", default="cpu", help="torch device (default cpu)")
+
+
+def cmd_generate(args) -> int:
+    from lato_model.flow.generate import generate_command
+
+    return generate_command(args)
+
+
+def cmd_remesh(args) -> int:
+    from pipeline.geometry.clean import clean_and_normalize
+    from pipeline.io.load import load_asset
+
+    from lato_model.flow.generate import remesh_command
+
+    if not os.path.isfile(args.input):
+        raise FileNotFoundError(f"input {args.input!r} does not exist (expected a mesh file)")
+    raw = load_asset(args.input, max_bytes=args.max_bytes)
+    mesh = clean_and_normalize(raw.vertices, raw.faces)
+    return remesh_command(args, mesh.vertices, mesh.faces, mesh.center, mesh.scale)
+
+
+def _add_flow_commands(sub) -> None:
+    p = sub.add_parser("train-flow", help="train the structure or the latent (T-voxel) flow on a manifest",
+                       description="Train a rectified flow from a `lato shards` run: `structure` (occupancy of the VAE's "
+                                   "base grid) or `latent` (the frozen VAE's latents on the active voxels, conditioned on "
+                                   "log n_vertices). Writes RUN/config.json, checkpoint.pt and log.csv; --resume continues "
+                                   "exactly.")
+    p.add_argument("kind", choices=("structure", "latent"))
+    p.add_argument("--manifest", required=True, metavar="M", help="manifest.json of a `lato shards` run (or its folder)")
+    p.add_argument("--vae", required=True, metavar="RUN",
+                   help="VAE run folder (its base resolution and levels; the latent flow encodes with it). The "
+                        "structure flow also takes a VAE config name (tiny, compact, paper)")
+    p.add_argument("--out", required=True, metavar="RUN2", help="run folder to write")
+    p.add_argument("--config", default="compact", help="flow config: tiny, compact, paper or a .json (default compact)")
+    p.add_argument("--steps", type=int, default=None, help="optimiser steps in all (default: the config's)")
+    p.add_argument("--batch-size", type=int, default=None, help="assets per step (default: the config's)")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
+    p.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_train_flow)
+
+    p = sub.add_parser("generate", help="generate meshes: structure flow -> latent flow -> VAE decoder -> mesh files",
+                       description="Sample N meshes conditioned on a vertex count and write DIR/generated-XX.obj|glb "
+                                   "plus DIR/generated.jsonl (one JSON object per mesh: mesh, vertices, faces, components, "
+                                   "watertight, seconds, target_vertices, ...).")
+    p.add_argument("--vae", required=True, metavar="RUN")
+    p.add_argument("--structure", required=True, metavar="RUN2", help="structure flow run")
+    p.add_argument("--latent", required=True, metavar="RUN3", help="latent flow run")
+    p.add_argument("--n", type=int, default=4, help="meshes to generate (default 4)")
+    p.add_argument("--vertices", type=int, default=None, help="requested vertex count (default: unconditional)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the first mesh; mesh i uses seed + i (default 0)")
+    p.add_argument("--format", choices=("obj", "glb"), default="obj", help="mesh file format (default obj)")
+    p.add_argument("--out", required=True, metavar="DIR")
+    _sampler_options(p)
+    p.set_defaults(func=cmd_generate)
+
+    p = sub.add_parser("remesh", help="geometry-conditioned generation: a new mesh with about N vertices on an input's shape",
+                       description="Voxelise INPUT (any format `lato normalize` reads) at the VAE's base resolution, "
+                                   "generate T-voxel latents there with the latent flow conditioned on --vertices, decode "
+                                   "with the VAE and write OUT in the input's units. Prints the Chamfer distance to the input.")
+    p.add_argument("input", metavar="INPUT")
+    p.add_argument("--vae", required=True, metavar="RUN")
+    p.add_argument("--latent", required=True, metavar="RUN3", help="latent flow run")
+    p.add_argument("--vertices", type=int, required=True, help="requested vertex count")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True, metavar="OUT", help="output mesh file (.obj or .glb)")
+    p.add_argument("--max-bytes", type=int, default=512 << 20, help="refuse larger input files (default 512 MiB)")
+    _sampler_options(p)
+    p.set_defaults(func=cmd_remesh)
+# ---- end flows
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="lato", description="LATO-style mesh dataset pipeline.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -213,6 +304,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("asset_id", metavar="ASSET_ID")
     p.add_argument("--npz", required=True, metavar="PATH")
     p.set_defaults(func=cmd_show)
+    _add_flow_commands(sub)
     return parser
 
 

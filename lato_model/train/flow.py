@@ -425,7 +425,65 @@ def train_occupancy_autoencoder(config: FlowTrainConfig, assets: list[FlowAsset]
     return ae.eval().requires_grad_(False)
 
 
+# ----------------------------------------------------------------------------- from a manifest
+
+
+def vae_settings(vae: str) -> tuple[object, str | None]:
+    """(VAEConfig, run folder or None) from a VAE run folder, or (structure flow only) a config name."""
+    from lato_model.configs import VAEConfig, load_config
+
+    if os.path.isdir(vae):
+        path = os.path.join(vae, "config.json")
+        if not os.path.isfile(path):
+            raise FileNotFoundError(f"{vae} is not a VAE run (no config.json); train one with `lato train-vae`")
+        with open(path) as fh:
+            return VAEConfig.from_dict(json.load(fh)), vae
+    return load_config(vae), None
+
+
+def read_latents(manifest: str, vae_run: str, device: str = "cpu") -> list[FlowAsset]:
+    """Every asset of a manifest as the frozen VAE's posterior means on its active voxels."""
+    from lato_model.train.vae import load_run, make_loader, to_device
+
+    vae, _ = load_run(vae_run, map_location=device)
+    out = []
+    for batch in make_loader(manifest, vae.cfg, shuffle=False, batch_size=1, drop_last=False):
+        z = vae.encode_latents(to_device(batch, device))
+        out.append(FlowAsset(str(batch["asset_id"][0]), z.coords[:, 1:].cpu().numpy().astype(np.int32),
+                             int(batch["n_vertices"][0]), z.feats.cpu().numpy().astype(np.float32)))
+    if not out:
+        raise ValueError(f"manifest {manifest} yielded no assets")
+    return out
+
+
+def train_flow_from_manifest(kind: str, manifest: str, vae: str, out_dir: str, *, config: str = "compact",
+                             steps: int | None = None, batch_size: int | None = None, resume: bool = False,
+                             show_progress: bool = True, device: str = "cpu") -> dict:
+    """``lato train-flow KIND``: read the manifest's assets through the loader at the VAE's base
+    resolution (latent: encode them with the frozen VAE), then :func:`train_flow`. Resuming reuses
+    the run's saved config (``steps`` may extend it)."""
+    if kind not in KINDS:
+        raise ValueError(f"flow kind must be one of {KINDS}, got {kind!r}")
+    if resume and os.path.isfile(os.path.join(out_dir, RUN_CONFIG)):
+        saved = read_run_config(out_dir)["train"]
+        saved.update({k: v for k, v in {"steps": steps, "batch_size": batch_size}.items() if v is not None})
+        cfg = FlowTrainConfig.from_dict(saved)
+    else:
+        cfg = load_flow_config(config, kind, steps=steps, batch_size=batch_size)
+    vae_cfg, vae_run = vae_settings(vae)
+    if kind == "latent" and vae_run is None:
+        raise ValueError(f"the latent flow needs a trained VAE run folder for --vae, got {vae!r}")
+    if kind == "latent":
+        assets = read_latents(manifest, vae_run, device)
+    else:
+        assets = read_structures(manifest, vae_cfg.base_resolution, levels=vae_cfg.levels)
+    info = {"manifest": os.path.abspath(manifest), "vae": os.path.abspath(vae_run) if vae_run else vae,
+            "vae_config": vae_cfg.to_dict(), "levels": int(vae_cfg.levels)}
+    return train_flow(cfg, assets, out_dir, base_resolution=vae_cfg.base_resolution, info=info, resume=resume,
+                      show_progress=show_progress, dist_info=DistInfo(device=device))
+
+
 __all__ = ["KINDS", "FlowTrainConfig", "FlowAsset", "FlowRun", "load_flow_config", "available_configs",
            "read_structures", "structure_batch", "latent_batch", "latent_stats", "build_model", "batch_loss",
-           "train_flow", "train_occupancy_autoencoder", "load_flow_run", "read_run_config", "ema_update",
+           "train_flow", "train_flow_from_manifest", "train_occupancy_autoencoder", "read_latents", "vae_settings", "load_flow_run", "read_run_config", "ema_update",
            "CheckpointError"]

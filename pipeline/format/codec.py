@@ -114,7 +114,12 @@ def row_stats(row: dict) -> dict:
 
 
 def decode_row(row: dict) -> dict[str, np.ndarray]:
-    """Every array of a stored shard row (the keys of ``lato show`` / ``process_asset``)."""
+    """Every array of a stored shard row (the keys of ``lato show`` / ``process_asset``).
+
+    Raises ``rowcheck.CorruptRow`` (a ValueError naming the column) for a corrupt row."""
+    from pipeline.format.rowcheck import check_shard_row
+
+    check_shard_row(row)  # before any numba kernel indexes with the row's numbers
     vertices, faces = fmt.decode_mesh_row(row)
     samples = vdf.SurfaceSamples.decode({"counts": row["sample_counts"], "bary": row["sample_bary"],
                                          "edge_counts": row["edge_sample_counts"], "edge_t": row["edge_sample_t"]})

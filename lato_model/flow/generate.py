@@ -1,0 +1,213 @@
+"""End-to-end generation (paper Sec. 3.3, inference): structure flow -> active voxels -> latent flow
+-> T-voxels -> VAE decoder -> vertex voxels and edges -> faces by the shared face rule
+(``pipeline.geometry.reconstruct``, the oracle's) -> a validated mesh file.
+
+Conditioning: unconditional (``target_vertices=None``), vertex count (c_v = log N_v on both flows,
+with classifier-free guidance w), and geometry (:func:`remesh`: the structure is the voxelised input
+mesh instead of the structure flow's sample). Image conditioning (the paper's DINOv2 features) has
+no slot filled here: no image encoder weights can be fetched.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from lato_model.flow.meshfile import compact, drop_degenerate, mesh_summary, validate_mesh, write_mesh
+from lato_model.flow.sampler import SamplerConfig, euler_sample
+from lato_model.models.structure_flow import grid_to_voxels
+from lato_model.sparse import SparseTensor
+from lato_model.train.flow import FlowRun, load_flow_run
+from pipeline.geometry.labels import active_voxels
+from pipeline.geometry.reconstruct import mesh_from_labels
+
+
+@dataclass
+class GenerationModels:
+    """The frozen models of one generation setup, checked to fit together."""
+
+    vae: torch.nn.Module
+    latent: FlowRun
+    structure: FlowRun | None = None
+    device: str = "cpu"
+
+    @property
+    def base_resolution(self) -> int:
+        return int(self.vae.cfg.base_resolution)
+
+
+def load_models(vae_run: str, latent_run: str, structure_run: str | None = None,
+                device: str = "cpu") -> GenerationModels:
+    """Load a VAE run and flow runs; refuse combinations that were not trained together."""
+    from lato_model.train.vae import load_run
+
+    vae, _ = load_run(vae_run, map_location=device)
+    latent = load_flow_run(latent_run, "latent", device)
+    structure = load_flow_run(structure_run, "structure", device) if structure_run else None
+    res = int(vae.cfg.base_resolution)
+    for name, run in (("latent", latent), ("structure", structure)):
+        if run is not None and run.base_resolution != res:
+            raise ValueError(f"the {name} flow was trained at base resolution {run.base_resolution}, the VAE "
+                             f"{vae_run} works at {res}")
+    if latent.config.model_config().channels != vae.cfg.latent_channels:
+        raise ValueError(f"the latent flow makes {latent.config.model_config().channels} channels, the VAE "
+                         f"expects {vae.cfg.latent_channels}")
+    return GenerationModels(vae.to(device), latent, structure, device)
+
+
+def _condition(target_vertices: int | None) -> torch.Tensor | None:
+    if target_vertices is None:
+        return None
+    if target_vertices < 1:
+        raise ValueError(f"the requested vertex count must be >= 1, got {target_vertices}")
+    return torch.tensor([math.log(target_vertices)], dtype=torch.float32)
+
+
+def _guided(config: SamplerConfig, cond) -> SamplerConfig:
+    """No guidance without a condition (both branches would be the unconditional one)."""
+    return config if cond is not None else SamplerConfig(config.steps, config.shift, 0.0)
+
+
+@torch.no_grad()
+def sample_structure(run: FlowRun, target_vertices: int | None, seed: int,
+                     sampler: SamplerConfig = SamplerConfig(), device: str = "cpu") -> np.ndarray:
+    """(A, 3) int32 active voxels at the base resolution, sampled from the structure flow."""
+    cfg = run.config.model_config()
+    cond = _condition(target_vertices)
+    cond = None if cond is None else cond.to(device)
+    gen = torch.Generator().manual_seed(2 * int(seed))
+    noise = torch.randn((1, cfg.channels) + (cfg.resolution,) * 3, generator=gen).to(device)
+    x0 = euler_sample(lambda x, t, c: run.model(x, t, c), noise, 1, _guided(sampler, cond), cond=cond)
+    grid = run.autoencoder.decode(x0) if run.autoencoder is not None else x0
+    return grid_to_voxels(grid)[:, 1:].cpu().numpy().astype(np.int32)
+
+
+@torch.no_grad()
+def sample_latents(run: FlowRun, voxels: np.ndarray, resolution: int, target_vertices: int | None, seed: int,
+                   sampler: SamplerConfig = SamplerConfig(), device: str = "cpu") -> SparseTensor:
+    """T-voxels on ``voxels`` (A, 3): a SparseTensor (A, C) of latents in the VAE's units."""
+    coords = torch.from_numpy(np.c_[np.zeros(len(voxels), np.int32), voxels].astype(np.int32))
+    x = SparseTensor.from_unsorted(coords, torch.zeros(len(coords), 0), resolution, 1)
+    x = SparseTensor(x.coords.to(device), x.feats.to(device), resolution, 1, check=False)
+    cond = _condition(target_vertices)
+    cond = None if cond is None else cond.to(device)
+    gen = torch.Generator().manual_seed(2 * int(seed) + 1)
+    noise = torch.randn((len(coords), run.config.model_config().channels), generator=gen).to(device)
+    z = euler_sample(lambda f, t, c: run.model(x.replace(f), t, c), noise, 1, _guided(sampler, cond), cond=cond)
+    return x.replace(run.stats.denormalize(z.cpu()).to(device))
+
+
+@torch.no_grad()
+def decode_mesh(vae: torch.nn.Module, z: SparseTensor) -> tuple[np.ndarray, np.ndarray, dict]:
+    """VAE decoder -> vertices (n, 3) float32 in the normalised cube and faces (m, 3) int32 (the
+    3-cycles of the predicted edges, degenerate ones dropped, unused vertices removed), and counts."""
+    out = vae.decode(z)[0]
+    finest = int(vae.cfg.base_resolution) << int(vae.cfg.levels)
+    vertices, faces = mesh_from_labels(out["vertex_voxels"], out["edges"], finest)
+    faces, n_degenerate = drop_degenerate(vertices, faces)
+    v, f = compact(vertices, faces)
+    return v, f, {"decoded_vertices": int(len(vertices)), "edges": int(len(out["edges"])),
+                  "degenerate_dropped": n_degenerate}
+
+
+def _finish(v: np.ndarray, f: np.ndarray, record: dict) -> dict:
+    problems = validate_mesh(v, f)
+    record.update(mesh_summary(v, f), valid=not problems, problems=problems)
+    return record
+
+
+def generate_one(models: GenerationModels, target_vertices: int | None, seed: int,
+                 sampler: SamplerConfig = SamplerConfig()) -> tuple[np.ndarray, np.ndarray, dict]:
+    """One mesh from noise: (vertices (n, 3) float32 in [-0.5, 0.5]^3, faces (m, 3) int32, record)."""
+    if models.structure is None:
+        raise ValueError("generation from noise needs a structure flow run (--structure)")
+    start = time.perf_counter()
+    voxels = sample_structure(models.structure, target_vertices, seed, sampler, models.device)
+    record = {"seed": int(seed), "target_vertices": target_vertices, "active_voxels": int(len(voxels))}
+    if len(voxels) == 0:
+        v, f = np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32)
+        record.update(decoded_vertices=0, edges=0, degenerate_dropped=0)
+        record["problems_structure"] = "the structure flow produced no active voxel"
+    else:
+        z = sample_latents(models.latent, voxels, models.base_resolution, target_vertices, seed, sampler,
+                           models.device)
+        v, f, counts = decode_mesh(models.vae, z)
+        record.update(counts)
+    record["seconds"] = round(time.perf_counter() - start, 3)
+    return v, f, _finish(v, f, record)
+
+
+def structure_of_mesh(vertices: np.ndarray, faces: np.ndarray, resolution: int) -> np.ndarray:
+    """(A, 3) int32 voxels of the ``resolution``^3 grid the surface of a normalised mesh meets (the
+    shard's active-voxel rule without the sample-point splats)."""
+    return active_voxels(np.asarray(vertices, np.float32), np.asarray(faces, np.int64), None, resolution)
+
+
+def remesh(models: GenerationModels, vertices: np.ndarray, faces: np.ndarray, target_vertices: int, seed: int = 0,
+           sampler: SamplerConfig = SamplerConfig()) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Geometry-conditioned generation on a normalised mesh (vertices (N, 3) in [-0.5, 0.5]^3, faces
+    (M, 3)): its voxelisation replaces the structure flow. Returns (vertices, faces, record) in the
+    normalised cube."""
+    start = time.perf_counter()
+    voxels = structure_of_mesh(vertices, faces, models.base_resolution)
+    if len(voxels) == 0:
+        raise ValueError("the input mesh meets no voxel (is it empty?)")
+    z = sample_latents(models.latent, voxels, models.base_resolution, target_vertices, seed, sampler, models.device)
+    v, f, counts = decode_mesh(models.vae, z)
+    record = {"seed": int(seed), "target_vertices": int(target_vertices), "active_voxels": int(len(voxels)), **counts,
+              "seconds": round(time.perf_counter() - start, 3)}
+    return v, f, _finish(v, f, record)
+
+
+def sampler_from_args(args) -> SamplerConfig:
+    return SamplerConfig(steps=args.steps, shift=args.shift, guidance=args.guidance)
+
+
+def generate_command(args) -> int:
+    """``lato generate``: N meshes into DIR plus DIR/generated.jsonl; exit 1 when one is invalid."""
+    if args.n < 1:
+        raise ValueError(f"--n must be >= 1, got {args.n}")
+    models = load_models(args.vae, args.latent, args.structure, args.device)
+    sampler = sampler_from_args(args)
+    os.makedirs(args.out, exist_ok=True)
+    records = []
+    for i in range(args.n):
+        v, f, rec = generate_one(models, args.vertices, args.seed + i, sampler)
+        name = f"generated-{i:02d}.{args.format}"
+        rec = {"mesh": name if rec["valid"] else None, **rec}
+        if rec["valid"]:
+            write_mesh(os.path.join(args.out, name), v, f)
+        records.append(rec)
+        print(f"{name}: {rec['vertices']} vertices, {rec['faces']} faces, {rec['components']} components, "
+              f"watertight {rec['watertight']}, {rec['seconds']:.2f} s"
+              + ("" if rec["valid"] else f"  NOT WRITTEN: {'; '.join(rec['problems'])}"), flush=True)
+    with open(os.path.join(args.out, "generated.jsonl"), "w") as fh:
+        for rec in records:
+            fh.write(json.dumps(rec, sort_keys=True) + "\n")
+    bad = sum(not r["valid"] for r in records)
+    print(f"wrote {args.n - bad} mesh(es) and {os.path.join(args.out, 'generated.jsonl')}"
+          + (f"; {bad} invalid" if bad else ""))
+    return 1 if bad else 0
+
+
+def remesh_command(args, vertices: np.ndarray, faces: np.ndarray, center: np.ndarray, scale: float) -> int:
+    """``lato remesh``: the input's normalised mesh (and its ``original = v * scale + center``) in, OUT written."""
+    from pipeline.eval.metrics import mesh_distance_metrics
+
+    models = load_models(args.vae, args.latent, None, args.device)
+    v, f, rec = remesh(models, vertices, faces, args.vertices, args.seed, sampler_from_args(args))
+    if not rec["valid"]:
+        print(f"lato remesh: the generated mesh is invalid ({'; '.join(rec['problems'])}); nothing written")
+        return 1
+    d = mesh_distance_metrics(v, f, vertices, faces, n_points=100_000)
+    write_mesh(args.out, (v.astype(np.float64) * scale + np.asarray(center, np.float64)).astype(np.float32), f)
+    print(f"wrote {args.out}: {rec['vertices']} vertices (requested {args.vertices}), {rec['faces']} faces, "
+          f"{rec['components']} components, watertight {rec['watertight']}, {rec['seconds']:.2f} s; "
+          f"Chamfer L1 {d['cd_l1']:.4f} / L2 {d['cd_l2']:.5f} to the input (normalised units)")
+    return 0
