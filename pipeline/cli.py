@@ -24,6 +24,39 @@ def _add_normalize_options(p: argparse.ArgumentParser) -> None:
                    help=f"exit {EXIT_ASSETS_FAILED} when more than this many assets fail (default 0; -1: never)")
 
 
+class UsageError(ValueError):
+    """A command-line option is out of range; exit 2 naming it, before any work starts."""
+
+
+def _check(ok: bool, option: str, rule: str, value) -> None:
+    if not ok:
+        raise UsageError(f"{option} must be {rule} (got {value!r})")
+
+
+def validate_options(args) -> None:
+    """Every option of normalize / shards checked before any work (exit 2 naming the option)."""
+    import math
+
+    _check(args.min_faces >= 0, "--min-faces", ">= 0", args.min_faces)
+    _check(args.max_faces >= 1, "--max-faces", ">= 1", args.max_faces)
+    _check(args.max_components is None or args.max_components >= 1, "--max-components", ">= 1", args.max_components)
+    _check(args.max_bytes > 0, "--max-bytes", "> 0", args.max_bytes)
+    _check(math.isfinite(args.timeout) and args.timeout > 0, "--timeout", "a finite number of seconds > 0", args.timeout)
+    _check(math.isfinite(args.max_memory_gb) and args.max_memory_gb > 0, "--max-memory-gb", "a finite number > 0", args.max_memory_gb)
+    _check(args.max_failed >= -1, "--max-failed", ">= -1 (-1: never fail the run)", args.max_failed)
+    _check(args.workers is None or args.workers >= 0, "--workers", ">= 0 (0 runs in this process)", args.workers)
+    _check(args.shard_bytes > 0, "--shard-bytes", "> 0", args.shard_bytes)
+    if getattr(args, "points", None) is None:
+        return
+    _check(args.points > 0, "--points", "> 0", args.points)
+    _check(-(1 << 63) <= args.seed < (1 << 63), "--seed", "a 64-bit signed integer", args.seed)
+    r = args.resolution
+    _check(r > 0 and r & (r - 1) == 0, "--resolution", "a power of two", r)
+    _check(0 <= args.levels <= 16 and (r << args.levels) <= 1 << 16, "--levels",
+           ">= 0 with resolution * 2**levels <= 65536", args.levels)
+    _check(math.isfinite(args.edge_fraction) and 0 <= args.edge_fraction < 1, "--edge-fraction", "in [0, 1)", args.edge_fraction)
+
+
 def normalize_config(args):
     from pipeline.run.normalize import NormalizeConfig
 
@@ -42,23 +75,28 @@ def _add_run_options(p: argparse.ArgumentParser, default_workers: int | None) ->
     g.add_argument("--retry-failed", action="store_true", help="process assets that failed in an earlier run again")
     g.add_argument("--shard-bytes", type=int, default=256 << 20, help="target bytes per output file (default 256 MiB)")
     g.add_argument("--quiet", action="store_true", help="no progress bar")
+    g.add_argument("--force", action="store_true",
+                   help="use --out even when it holds files a lato run did not write (never deleted) or the output of another stage")
 
 
 def _run(args, sample) -> int:
     from pipeline.io.inputs import InputError
     from pipeline.run.executors import make_executor
     from pipeline.run.normalize import preload
+    from pipeline.run.outdir import check_out_dir
     from pipeline.run.runner import RunConfig, run
 
     missing = [i for i in args.inputs if not os.path.exists(i)]
     if missing:  # before a cluster is started for nothing
         raise InputError(f"input {missing[0]!r} does not exist (expected a mesh file, a folder or a manifest)")
     config = RunConfig(normalize=normalize_config(args), sample=sample, shard_bytes=args.shard_bytes)
+    check_out_dir(args.out, writes_shards=sample is not None, force=args.force)  # before a cluster starts
     executor = make_executor(args.workers, args.scheduler, worker_setup=preload)
     try:
         if executor.dashboard:
             print(f"dask dashboard: {executor.dashboard}", flush=True)
-        summary = run(args.inputs, args.out, config, executor, retry_failed=args.retry_failed, progress=not args.quiet)
+        summary = run(args.inputs, args.out, config, executor, retry_failed=args.retry_failed, progress=not args.quiet,
+                      force=args.force)
     finally:
         executor.close()
     print(summary.text())
@@ -66,12 +104,14 @@ def _run(args, sample) -> int:
 
 
 def cmd_normalize(args) -> int:
+    validate_options(args)
     return _run(args, None)
 
 
 def cmd_shards(args) -> int:
     from pipeline.format.codec import SampleConfig
 
+    validate_options(args)
     sample = SampleConfig(n_points=args.points, seed=args.seed, base_resolution=args.resolution, levels=args.levels,
                           edge_fraction=args.edge_fraction, edge_voxels=args.edge_voxels,
                           samples=not args.no_samples)
@@ -311,10 +351,12 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     from pipeline.io.inputs import InputError
 
+    from pipeline.run.outdir import OutDirError
+
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (InputError, FileNotFoundError, KeyError, ValueError) as err:
+    except (InputError, OutDirError, FileNotFoundError, KeyError, ValueError) as err:
         msg = err.args[0] if isinstance(err, KeyError) and err.args else err
         print(f"lato {args.command}: error: {msg}", file=sys.stderr)
         return 2

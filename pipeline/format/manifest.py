@@ -101,7 +101,9 @@ def load_manifest(location: str | os.PathLike, storage_options: dict | None = No
     """Read and check the manifest at ``location``: a ``manifest.json`` path or URL, or the dataset
     folder holding it. Raises ManifestError naming the file on any problem."""
     location = os.fspath(location)
-    if not _is_url(location) and os.path.isdir(location.removeprefix("file://")):
+    if _is_url(location) and not location.endswith(".json"):
+        location = posixpath.join(location, MANIFEST_FILE)
+    elif not _is_url(location) and os.path.isdir(location.removeprefix("file://")):
         location = os.path.join(location, MANIFEST_FILE)
     try:
         text = _read_text(location, storage_options)
