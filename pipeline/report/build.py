@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from pipeline.errors import AssetStatus
 from pipeline.eval.oracle import oracle_row
 from pipeline.format import layout
 from pipeline.format import schema as fmt
@@ -105,7 +106,7 @@ def _counts(assets: data.Assets) -> dict[str, int]:
 
 def _overview(assets: data.Assets, manifest: dict) -> str:
     counts = _counts(assets)
-    ok = assets.mask("ok")
+    ok = assets.mask(AssetStatus.OK)
     totals = manifest.get("totals", {})
     items = [(f"{len(assets):,}", "assets", "")]
     items += [(f"{counts.get(s, 0):,}", s, s) for s in ("ok", "failed", "filtered", "duplicate")]
@@ -140,7 +141,7 @@ def _status(assets: data.Assets, options: ReportOptions) -> str:
 
 
 def _geometry(assets: data.Assets, manifest: dict) -> str:
-    ok = assets.mask("ok")
+    ok = assets.mask(AssetStatus.OK)
     sampled = ok & ~np.isnan(assets.col("n_active_voxels"))
 
     def col(name, where):
@@ -168,7 +169,7 @@ def _geometry(assets: data.Assets, manifest: dict) -> str:
 
 
 def _topology(assets: data.Assets) -> str:
-    ok = assets.mask("ok")
+    ok = assets.mask(AssetStatus.OK)
     n_ok = int(ok.sum())
     if not n_ok:
         return page.section("Topology", '<p class="note">No ok assets.</p>', "topology")

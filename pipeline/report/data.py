@@ -5,7 +5,6 @@ only; nothing here draws.
 
 from __future__ import annotations
 
-import json
 import os
 import re
 from collections import Counter
@@ -15,8 +14,10 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from pipeline.errors import AssetStatus
 from pipeline.format import layout
 from pipeline.format import schema as fmt
+from pipeline.format.manifest import load_manifest
 
 # written by the sample stage of newer runs (fidelity-aware curation); a report reads older runs too
 CURATION_COLUMNS = ("oracle_face_recall", "oracle_face_precision", "collision_rate", "max_faces_per_edge")
@@ -73,12 +74,10 @@ def read_assets(out_dir: str) -> Assets:
 
 
 def read_manifest(out_dir: str) -> dict:
-    """manifest.json, or {} for a run that did not finish writing one."""
-    path = os.path.join(out_dir, layout.MANIFEST_FILE)
-    if not os.path.exists(path):
+    """The manifest's JSON, checked by the shared reader; {} for a run that has not written one yet."""
+    if not os.path.exists(os.path.join(out_dir, layout.MANIFEST_FILE)):
         return {}
-    with open(path) as fh:
-        return json.load(fh)
+    return dict(load_manifest(out_dir).raw)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -109,7 +108,7 @@ def reason_groups(assets: Assets, limit: int = 15) -> tuple[list[ReasonGroup], i
     status, reason = assets.col("status"), assets.col("reason")
     counts: Counter = Counter()
     first: dict[tuple[str, str], int] = {}
-    for i in np.flatnonzero((status == "failed") | (status == "filtered")):
+    for i in np.flatnonzero((status == AssetStatus.FAILED) | (status == AssetStatus.FILTERED)):
         key = (status[i], reason_pattern(reason[i]))
         counts[key] += 1
         first.setdefault(key, int(i))
@@ -208,7 +207,7 @@ class GalleryPick:
 def gallery_picks(assets: Assets, n_sample: int, n_worst: int, seed: int) -> list[GalleryPick]:
     """A fixed, seeded sample of the assets that have a shard row (input order), then the
     ``n_worst`` others with the lowest oracle face recall (when the run recorded it)."""
-    has_row = assets.mask("ok") & (assets.col("shard_file") != "") if assets.has("shard_file") else np.zeros(len(assets), bool)
+    has_row = assets.mask(AssetStatus.OK) & (assets.col("shard_file") != "")
     candidates = np.flatnonzero(has_row)
     rng = np.random.default_rng(seed)
     chosen = np.sort(rng.choice(candidates, size=min(n_sample, len(candidates)), replace=False)) if len(candidates) else candidates

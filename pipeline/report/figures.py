@@ -188,6 +188,10 @@ def _show_shade(ax, shade: np.ndarray, cam: render.Camera, cmap: str, alpha: flo
 
 def _points_panel(fig, ax, arrays: dict[str, np.ndarray], cam: render.Camera) -> None:
     points, disp = arrays["points"], arrays["displacements"]
+    ax.set_title("VDF points, mean |d|", fontsize=12)
+    if not len(points):
+        ax.text(0.5, 0.5, "no VDF samples stored", transform=ax.transAxes, ha="center", va="center", color=INK)
+        return
     keep = render.subsample(len(points), POINT_LIMIT)
     length = np.linalg.norm(disp[keep].astype(np.float64), axis=2).mean(axis=1)
     view = cam.view(points[keep])
@@ -201,4 +205,3 @@ def _points_panel(fig, ax, arrays: dict[str, np.ndarray], cam: render.Camera) ->
     cbar.ax.tick_params(labelsize=6.5, length=2)
     cbar.ax.xaxis.set_minor_formatter("")
     cbar.outline.set_linewidth(0.4)
-    ax.set_title("VDF points, mean |d|", fontsize=12)

@@ -1,0 +1,91 @@
+"""The report's counting: reason patterns, threshold effects, the gallery's picks, and a reader that
+takes runs with and without the curation columns but nothing else off-spec."""
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from pipeline.format import schema as fmt
+from pipeline.report.data import (Assets, gallery_picks, read_assets, reason_groups, reason_pattern,
+                                  threshold_effects)
+
+
+def _table(rows: list[dict], recall=None, precision=None) -> pa.Table:
+    table = fmt.table_from_rows(rows, fmt.ASSETS_SCHEMA)
+    if recall is not None:
+        table = table.append_column("oracle_face_recall", pa.array(recall, pa.float64()))
+        table = table.append_column("oracle_face_precision", pa.array(precision, pa.float64()))
+    return table
+
+
+def _rows(n: int) -> list[dict]:
+    rows = []
+    for i in range(n):
+        status = "ok" if i % 4 else ("failed" if i % 8 else "filtered")
+        rows.append({"asset_id": f"a{i:03d}", "input_index": i, "source": f"s{i}", "status": status,
+                     "reason": {"ok": "", "failed": f"truncated GLB: header declares {40 + i} bytes but the file has {i}",
+                                "filtered": "max_faces: 3000000 > 2000000"}[status],
+                     "n_faces": 100 * (i + 1), "shard_file": "shards/shard-00000.parquet" if status == "ok" else ""})
+    return rows
+
+
+def test_reason_pattern_groups_particulars():
+    a = reason_pattern("truncated GLB: header declares 48 bytes but the file has 47")
+    b = reason_pattern("truncated GLB: header declares 1200 bytes but the file has 3")
+    assert a == b == "truncated GLB: header declares N bytes but the file has N"
+    assert reason_pattern("glTF buffer 0 URI '../secret.bin' points outside") == "glTF buffer N URI '…' points outside"
+    assert reason_pattern("no triangle faces (8 vertices: a point cloud)") != reason_pattern("empty file (0 bytes)")
+
+
+def test_reason_groups_count_each_pattern_with_its_first_example():
+    assets = Assets(_table(_rows(40)))
+    groups, left = reason_groups(assets)
+    assert left == 0 and [(g.status, g.count) for g in groups] == [("filtered", 5), ("failed", 5)]  # ties: first seen first
+    assert groups[1].example_index == 4 and "declares 44 bytes" in groups[1].example_reason
+    groups, left = reason_groups(Assets(_table(_rows(40)[1:])), limit=1)
+    assert (groups[0].status, groups[0].count, left) == ("failed", 5, 1)
+
+
+def test_threshold_effects_count_assets_and_faces_removed():
+    rows = _rows(8)
+    recall = [0.5, 0.99, 1.0, None, 0.97, 1.0, 0.999, 0.9]
+    precision = [1.0] * 8
+    assets = Assets(_table(rows, recall, precision))
+    effects = {(e.option, e.threshold): e for e in threshold_effects(assets, {"sample": {"min_face_recall": 0.97}})}
+    e = effects[("--min-face-recall", 0.98)]
+    faces = {i: 100 * (i + 1) for i in range(8)}
+    assert (e.assets_removed, e.assets_with_value) == (3, 7)  # 0.5, 0.97, 0.9 are below 0.98; None is unknown
+    assert e.faces_removed == faces[0] + faces[4] + faces[7]
+    assert e.p10_recall_kept == pytest.approx(np.percentile([0.99, 1.0, 1.0, 0.999], 10))
+    assert effects[("--min-face-recall", 0.97)].configured and effects[("--min-face-recall", 0.97)].assets_removed == 2
+    assert not any(opt == "--max-collision-rate" for opt, _ in effects)  # no such column: no made-up rows
+
+
+def test_gallery_picks_are_seeded_and_add_the_worst_recall():
+    rows = _rows(40)
+    recall = [1.0 - 0.01 * (i % 7) if r["status"] == "ok" else None for i, r in enumerate(rows)]
+    assets = Assets(_table(rows, recall, recall))
+    a = gallery_picks(assets, 5, 3, seed=1)
+    assert a == gallery_picks(assets, 5, 3, seed=1) and a != gallery_picks(assets, 5, 3, seed=2)
+    sample = [p.index for p in a if p.why == "sample"]
+    worst = [p.index for p in a if p.why == "worst recall"]
+    assert len(sample) == 5 and len(worst) == 3 and not set(sample) & set(worst)
+    assert all(rows[i]["status"] == "ok" for i in sample + worst)
+    others = [recall[i] for i in range(40) if recall[i] is not None and i not in sample]
+    assert sorted(recall[i] for i in worst) == sorted(others)[:3]
+    no_recall = Assets(_table(rows))
+    assert [p.why for p in gallery_picks(no_recall, 5, 3, seed=1)] == ["sample"] * 5
+
+
+def test_reader_takes_curation_columns_or_none_but_rejects_other_drift(tmp_path):
+    table = _table(_rows(4), [1.0] * 4, [1.0] * 4)
+    pq.write_table(table, tmp_path / "assets.parquet")
+    assert read_assets(str(tmp_path)).has("oracle_face_recall")
+    pq.write_table(table.drop_columns(["oracle_face_recall", "oracle_face_precision"]), tmp_path / "assets.parquet")
+    assert not read_assets(str(tmp_path)).has("oracle_face_recall")
+    pq.write_table(table.drop_columns(["n_faces"]), tmp_path / "assets.parquet")
+    with pytest.raises(ValueError, match=r"missing \['n_faces'\]"):
+        read_assets(str(tmp_path))
+    with pytest.raises(FileNotFoundError, match="lato shards"):
+        read_assets(str(tmp_path / "nope"))
