@@ -69,9 +69,23 @@ def keys_to_coords(keys: np.ndarray, resolution: int) -> np.ndarray:
     return np.stack([xy // resolution, xy % resolution, z], axis=1).astype(np.int32)
 
 
-def _grid_coords(grid: np.ndarray) -> np.ndarray:
+@numba.njit(cache=True, nogil=True)
+def _grid_coords(grid):
     """(A, 3) int32 coordinates of the true cells of a dense (res, res, res) grid, lexicographic."""
-    return np.argwhere(grid).astype(np.int32)
+    flat = grid.ravel()
+    n = 0
+    for t in range(flat.shape[0]):
+        n += flat[t]
+    out = np.empty((n, 3), np.int32)
+    r1, r2 = grid.shape[1], grid.shape[2]
+    k = 0
+    for t in range(flat.shape[0]):
+        if flat[t]:
+            out[k, 0] = t // (r1 * r2)
+            out[k, 1] = (t // r2) % r1
+            out[k, 2] = t % r2
+            k += 1
+    return out
 
 
 # ----------------------------------------------------------------------------- vertex octree
@@ -383,12 +397,26 @@ def _clampi(x, lo, hi):
 
 
 @numba.njit(cache=True, nogil=True)
+def _all_marked(grid, lo, hi):
+    """Every voxel of the index box lo..hi (inclusive) is already marked."""
+    for x in range(lo[0], hi[0] + 1):
+        for y in range(lo[1], hi[1] + 1):
+            for z in range(lo[2], hi[2] + 1):
+                if not grid[x, y, z]:
+                    return False
+    return True
+
+
+@numba.njit(cache=True, nogil=True)
 def _mark_triangles(vertices, faces, res, grid):
     """Mark every voxel whose closed box the triangle meets (exact SAT in grid units, float64).
 
-    Candidates: the triangle's bounding box; along the normal's dominant axis only the voxels of each
-    column that the triangle's plane reaches (+-1 voxel margin) -- SAT decides each candidate.
-    Faces whose normal is exactly zero are skipped.
+    Candidates: the voxels whose closed boxes meet the triangle's bounding box (index ceil(min) - 1 to
+    floor(max) per axis); along the normal's dominant axis only the voxels of each column that the
+    triangle's plane reaches (+-1 voxel margin) -- SAT decides each candidate. A triangle whose
+    candidates are all marked already (by the sample points, marked first, or by earlier faces) can
+    add nothing and is skipped: this is the common case at the default K, and the output is the same
+    union. Faces whose normal is exactly zero are skipped.
     """
     t = np.empty((3, 3), np.float64)
     lo = np.empty(3, np.int64)
@@ -399,16 +427,15 @@ def _mark_triangles(vertices, faces, res, grid):
         for c in range(3):
             for d in range(3):
                 t[c, d] = (np.float64(vertices[faces[f, c], d]) + 0.5) * rs
-        inside = True  # bbox strictly inside one voxel's interior (except possibly its upper faces)
         for d in range(3):
             mn = min(t[0, d], t[1, d], t[2, d])
             mx = max(t[0, d], t[1, d], t[2, d])
-            fmn = np.floor(mn)
-            inside = inside and fmn == np.floor(mx) and mn > fmn and fmn >= 0.0 and fmn < rs
-            lo[d] = _clampi(np.int64(fmn) - 1, 0, res - 1)
+            lo[d] = _clampi(np.int64(np.ceil(mn)) - 1, 0, res - 1)
             hi[d] = _clampi(np.int64(np.floor(mx)), 0, res - 1)
-        if inside:  # the closed triangle lies in voxel hi and touches no other voxel
+        if lo[0] == hi[0] and lo[1] == hi[1] and lo[2] == hi[2]:  # one candidate: the vertices' voxel
             grid[hi[0], hi[1], hi[2]] = True
+            continue
+        if _all_marked(grid, lo, hi):
             continue
         ux, uy, uz = t[1, 0] - t[0, 0], t[1, 1] - t[0, 1], t[1, 2] - t[0, 2]
         vx, vy, vz = t[2, 0] - t[0, 0], t[2, 1] - t[0, 1], t[2, 2] - t[0, 2]
@@ -461,24 +488,38 @@ def _mark_points(points, res, d, grid):
     """Mark floor voxels of p + d * {-1, 0, 1}^3, each coordinate clipped to [-0.5+1e-6, 0.5-1e-6]
     (float64). d = 0: just each point's voxel, clip(floor((p + 0.5) * res), 0, res - 1).
 
-    The 27 offsets are a tensor product: 3 indices per axis, 27 (possibly repeated) writes.
+    The 27 offsets are a tensor product of 3 indices per axis; the quantization is monotone, so the
+    middle index lies between the outer two and the voxels marked are the index box from p - d to
+    p + d. When 2d is below a voxel (the default d is about a quarter voxel) that box has at most two
+    indices per axis, so 8 branch-free writes (repeats allowed) replace the 27.
     """
     rs = np.float64(res)
     top = res - 1
     lo_c = -0.5 + 1e-6
     hi_c = 0.5 - 1e-6
+    narrow = 2.0 * d * rs < 0.999  # then x + d and x - d quantize at most one index apart
     for p in range(points.shape[0]):
         x = np.float64(points[p, 0])
         y = np.float64(points[p, 1])
         z = np.float64(points[p, 2])
         if d > 0.0:
-            x0, x1, x2 = _qclip(x - d, lo_c, hi_c, rs, top), _qclip(x, lo_c, hi_c, rs, top), _qclip(x + d, lo_c, hi_c, rs, top)
-            y0, y1, y2 = _qclip(y - d, lo_c, hi_c, rs, top), _qclip(y, lo_c, hi_c, rs, top), _qclip(y + d, lo_c, hi_c, rs, top)
-            z0, z1, z2 = _qclip(z - d, lo_c, hi_c, rs, top), _qclip(z, lo_c, hi_c, rs, top), _qclip(z + d, lo_c, hi_c, rs, top)
-            for i in (x0, x1, x2):
-                for j in (y0, y1, y2):
-                    for k in (z0, z1, z2):
-                        grid[i, j, k] = True
+            x0, x2 = _qclip(x - d, lo_c, hi_c, rs, top), _qclip(x + d, lo_c, hi_c, rs, top)
+            y0, y2 = _qclip(y - d, lo_c, hi_c, rs, top), _qclip(y + d, lo_c, hi_c, rs, top)
+            z0, z2 = _qclip(z - d, lo_c, hi_c, rs, top), _qclip(z + d, lo_c, hi_c, rs, top)
+            if narrow:
+                grid[x0, y0, z0] = True
+                grid[x0, y0, z2] = True
+                grid[x0, y2, z0] = True
+                grid[x0, y2, z2] = True
+                grid[x2, y0, z0] = True
+                grid[x2, y0, z2] = True
+                grid[x2, y2, z0] = True
+                grid[x2, y2, z2] = True
+            else:
+                for i in range(x0, x2 + 1):
+                    for j in range(y0, y2 + 1):
+                        for k in range(z0, z2 + 1):
+                            grid[i, j, k] = True
         else:
             i = _clampi(np.int64(np.floor((x + 0.5) * rs)), 0, top)
             j = _clampi(np.int64(np.floor((y + 0.5) * rs)), 0, top)
@@ -505,11 +546,11 @@ def active_voxels(vertices, faces, points=None, resolution: int = DEFAULT_BASE_R
     grid = np.zeros((res, res, res), np.bool_)
     v = np.ascontiguousarray(vertices, dtype=np.float32).reshape(-1, 3)
     f = np.ascontiguousarray(faces, dtype=np.int64).reshape(-1, 3)
-    _mark_triangles(v, f, res, grid)
-    _mark_points(v, res, 0.0, grid)
-    if points is not None and len(points):
+    if points is not None and len(points):  # points first: most faces then find their voxels marked
         d = default_point_dilation(res) if point_dilation is None else float(point_dilation)
         _mark_points(np.ascontiguousarray(points, dtype=np.float32).reshape(-1, 3), res, d, grid)
+    _mark_points(v, res, 0.0, grid)
+    _mark_triangles(v, f, res, grid)
     return _grid_coords(grid)
 
 
