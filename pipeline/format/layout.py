@@ -28,6 +28,11 @@ SHARDS_DIR = "shards"
 RUN_INFO_FILE = "run.json"
 WORK_DIR = "_work"
 MESH_ROW_GROUP = 16
+MESH_FILE = MESHES_DIR + "/meshes-{:05d}.parquet"  # the n-th mesh file
+SHARD_FILE = SHARDS_DIR + "/shard-{:05d}.parquet"  # the n-th shard file
+DATA_FILE_PATTERN = r"(meshes/meshes|shards/shard)-\d{5}\.parquet"
+TMP_MARK = ".tmp-"  # temporary names: f"{final name}{TMP_MARK}{8 hex digits}", renamed into place when complete
+TMP_PATTERN = r"\.tmp-[0-9a-f]{8}"
 
 
 def write_assets(out_dir: str, records: list[dict]) -> str:

@@ -1,9 +1,15 @@
-"""``lato verify``: every data file checked against the manifest (checksum, rows, row groups, schema)."""
+"""``lato verify``: every data file checked against the manifest (checksum, rows, row groups, schema),
+every shard row's config columns against the manifest's config, and the manifest against itself.
+
+Entries are never followed outside the dataset folder, and nothing but regular files is opened (a
+FIFO named in a manifest never blocks verify).
+"""
 
 from __future__ import annotations
 
 import json
 import os
+import stat
 
 import pyarrow.parquet as pq
 
@@ -17,30 +23,104 @@ def verify(out_dir: str) -> list[str]:
     """Problems found, one line each naming the file; empty when everything matches."""
     path = os.path.join(out_dir, MANIFEST_FILE)
     try:
+        if not stat.S_ISREG(os.stat(path).st_mode):
+            return [f"{path}: not a regular file; refused"]
         with open(path) as fh:
             manifest = json.load(fh)
     except FileNotFoundError:
         return [f"{path}: missing (not a finished `lato shards` output folder?)"]
-    except json.JSONDecodeError as err:
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
         return [f"{path}: not valid JSON ({err})"]
+    if not isinstance(manifest, dict):
+        return [f"{path}: not a JSON object"]
     if manifest.get("schema_version") != fmt.SCHEMA_VERSION:
         return [f"{path}: schema_version {manifest.get('schema_version')} != {fmt.SCHEMA_VERSION}"]
     problems = []
-    for kind, entries in manifest.get("files", {}).items():
+    files = manifest.get("files")
+    if not isinstance(files, dict):
+        return [f"{path}: 'files' is not an object"]
+    for kind, entries in files.items():
+        if kind not in _SCHEMAS or not isinstance(entries, list):
+            problems.append(f"{path}: unknown or malformed file list {kind!r}")
+            continue
         for entry in entries:
-            problems += _check_file(out_dir, entry, _SCHEMAS[kind])
-    assets = os.path.join(out_dir, manifest.get("assets_file", ASSETS_FILE))
+            found = _check_entry(out_dir, path, entry, _SCHEMAS[kind])
+            if kind == "shards" and not found:
+                found = _check_rows_config(os.path.join(out_dir, entry["path"]), manifest.get("config") or {})
+            problems += found
+    problems += _check_totals(path, manifest, files)
+    assets = os.path.join(out_dir, ASSETS_FILE)
+    if manifest.get("assets_file", ASSETS_FILE) != ASSETS_FILE:
+        problems.append(f"{path}: assets_file {manifest.get('assets_file')!r} is not {ASSETS_FILE!r}; refused")
     try:
+        if not stat.S_ISREG(os.lstat(assets).st_mode):
+            raise OSError(f"{assets} is not a regular file")
         fmt.check_schema(pq.read_schema(assets), fmt.ASSETS_SCHEMA, assets)
     except (OSError, ValueError) as err:
         problems.append(f"{assets}: {err}")
     return problems
 
 
+def _check_entry(out_dir: str, manifest_path: str, entry, schema) -> list[str]:
+    keys = ("path", "rows", "row_groups", "bytes", "sha256")
+    if not isinstance(entry, dict) or any(k not in entry for k in keys):
+        return [f"{manifest_path}: malformed file entry {entry!r}"]
+    rel = entry["path"]
+    root = os.path.realpath(out_dir)
+    if not isinstance(rel, str) or os.path.isabs(rel) or os.path.commonpath([root, os.path.realpath(os.path.join(root, rel))]) != root:
+        return [f"{manifest_path}: file entry {rel!r} points outside the dataset folder; refused"]
+    return _check_file(out_dir, entry, schema)
+
+
+def _check_totals(manifest_path: str, manifest: dict, files: dict) -> list[str]:
+    """A shards dataset whose ok assets have no shard rows (an emptied list) is bad."""
+    totals = manifest.get("totals") or {}
+    config = manifest.get("config") or {}
+    if config.get("sample") is None:
+        return []
+    rows = sum(e.get("rows", 0) for e in files.get("shards") or [] if isinstance(e, dict))
+    ok = totals.get("ok", 0)
+    if ok != rows:
+        return [f"{manifest_path}: {ok} ok assets but the shard files listed hold {rows} rows"]
+    return []
+
+
+_CONFIG_COLUMNS = {"seed": "seed", "base_resolution": "base_resolution", "levels": "levels", "n_points": "n_points"}
+
+
+def _check_rows_config(path: str, config: dict) -> list[str]:
+    """Every row's seed, resolution, levels and point counts equal the manifest's sample config."""
+    sample = config.get("sample")
+    if not isinstance(sample, dict):
+        return [f"{path}: shards listed but the manifest has no sample config"]
+    cols = ["asset_id", *_CONFIG_COLUMNS, "n_edge_points"]
+    table = pq.read_table(path, columns=cols).to_pydict()
+    want = {col: sample.get(key) for col, key in _CONFIG_COLUMNS.items()}
+    want_edge = int(round(float(sample.get("edge_fraction", 0.0)) * int(sample.get("n_points", 0))))
+    if sample.get("samples", True) is False:  # --no-samples: mesh and labels only
+        want["n_points"], want_edge = 0, 0
+    out = []
+    for i, asset in enumerate(table["asset_id"]):
+        bad = [f"{c} {table[c][i]} != {want[c]}" for c in want if table[c][i] != want[c]]
+        if table["n_edge_points"][i] != want_edge:
+            bad.append(f"n_edge_points {table['n_edge_points'][i]} != {want_edge}")
+        if bad:
+            out.append(f"{path}: row {i} ({asset}) was made under another sample config: {', '.join(bad)}")
+            if len(out) >= 5:
+                break
+    return out
+
+
 def _check_file(out_dir: str, entry: dict, schema) -> list[str]:
     path = os.path.join(out_dir, entry["path"])
-    if not os.path.exists(path):
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
         return [f"{path}: missing"]
+    except OSError as err:
+        return [f"{path}: cannot stat ({err.strerror or err})"]
+    if not stat.S_ISREG(st.st_mode):
+        return [f"{path}: not a regular file (a link, folder or FIFO); refused"]
     if os.path.getsize(path) != entry["bytes"]:
         return [f"{path}: {os.path.getsize(path)} bytes, manifest says {entry['bytes']}"]
     if file_digest(path) != entry["sha256"]:

@@ -3,7 +3,10 @@
 A manifest is JSONL, CSV or Parquet with a ``path`` column and optional ``uid``, ``license``,
 ``source`` columns (an Objaverse export has these); relative paths are relative to the manifest's
 folder. A folder is searched recursively for mesh files. An asset's id is its ``uid`` when given,
-else the first 32 hex digits of the sha256 of its bytes.
+else the first 32 hex digits of the sha256 of its bytes, computed by the task that reads the file
+(the driver never reads asset files: expanding a million-row manifest costs one ``stat`` per uid-less
+row and nothing per uid row). A manifest that is not a table of rows, or a bad row, is refused with
+the file and line named.
 """
 
 from __future__ import annotations
@@ -14,15 +17,20 @@ import json
 import os
 from dataclasses import dataclass
 
-from pipeline.format.layout import file_digest
 from pipeline.io.load import MESH_EXTENSIONS
 
 MANIFEST_EXTENSIONS = (".jsonl", ".csv", ".parquet")
+MANIFEST_COLUMNS = ("path", "uid", "license", "source")
+MAX_UID_CHARS = 1024
 
 
 @dataclass(frozen=True)
 class AssetRef:
-    """One input asset. ``index`` is its position in the input order (it decides who is 'first')."""
+    """One input asset. ``index`` is its position in the input order (it decides who is 'first').
+
+    ``asset_id`` is the uid, or '' until the task hashes the file. ``work_key`` names the asset's
+    committed work: the uid, else the file's path, size and modification time (a changed file is
+    redone)."""
 
     input_index: int
     asset_id: str
@@ -31,6 +39,7 @@ class AssetRef:
     license: str = ""
     uid: str = ""
     error: str = ""  # set when the input itself is unusable (missing file, bad manifest row)
+    work_key: str = ""
 
 
 class InputError(Exception):
@@ -61,31 +70,55 @@ def _walk_meshes(folder: str) -> list[str]:
 
 
 def read_manifest(path: str) -> list[dict]:
-    """Rows of a JSONL / CSV / Parquet manifest; relative ``path`` values resolved against its folder."""
+    """Rows of a JSONL / CSV / Parquet manifest; relative ``path`` values resolved against its folder.
+
+    Raises InputError naming the file and the line (row) of the first problem: not UTF-8, not a
+    table of rows, an unknown column, a row without a path, a uid that is not a printable string.
+    """
     base = os.path.dirname(os.path.abspath(path))
     lower = path.lower()
-    if lower.endswith(".jsonl"):
-        rows = _read_jsonl(path)
-    elif lower.endswith(".csv"):
-        with open(path, newline="", encoding="utf-8") as fh:
-            rows = list(csv.DictReader(fh))
-    else:
-        import pyarrow.parquet as pq
-
-        rows = pq.read_table(path).to_pylist()
-    if rows and "path" not in rows[0]:
-        raise InputError(f"manifest {path}: no 'path' column (columns: {sorted(rows[0])})")
+    try:
+        if lower.endswith(".jsonl"):
+            rows = _read_jsonl(path)
+        elif lower.endswith(".csv"):
+            rows = _read_csv(path)
+        else:
+            rows = _read_parquet(path)
+    except UnicodeDecodeError as err:
+        raise InputError(f"manifest {path}: not UTF-8 text (byte {err.start}: {err.reason})") from None
+    except OSError as err:
+        raise InputError(f"manifest {path}: cannot read ({err.strerror or err})") from None
+    if not rows:
+        raise InputError(f"manifest {path}: no rows (an empty manifest names no asset)")
     out = []
-    for row in rows:
-        row = {k: ("" if v is None else str(v)) for k, v in row.items()}
-        p = row.get("path", "")
-        if p and not os.path.isabs(p) and "://" not in p:
-            row["path"] = os.path.join(base, p)
-        out.append(row)
+    for line, row in rows:
+        out.append(_check_row(path, line, row, base))
     return out
 
 
-def _read_jsonl(path: str) -> list[dict]:
+def _check_row(path: str, line: int, row: dict, base: str) -> dict:
+    where = f"manifest {path} line {line}"
+    unknown = sorted(set(row) - set(MANIFEST_COLUMNS))
+    if unknown:
+        raise InputError(f"{where}: unknown column(s) {unknown} (known: {', '.join(MANIFEST_COLUMNS)})")
+    if "path" not in row:
+        raise InputError(f"{where}: no 'path' column")
+    clean = {}
+    for k, v in row.items():
+        if v is not None and not isinstance(v, (str, int)) or isinstance(v, bool):
+            raise InputError(f"{where}: column {k!r} holds {type(v).__name__} {v!r}, expected a string")
+        clean[k] = "" if v is None else str(v)
+    uid = clean.get("uid", "")
+    if len(uid) > MAX_UID_CHARS or not uid.isprintable():
+        raise InputError(f"{where}: uid {uid[:60]!r}{'...' if len(uid) > 60 else ''} is not a printable string "
+                         f"of at most {MAX_UID_CHARS} characters")
+    p = clean["path"]
+    if p and not os.path.isabs(p) and "://" not in p:
+        clean["path"] = os.path.join(base, p)
+    return clean
+
+
+def _read_jsonl(path: str) -> list[tuple[int, dict]]:
     rows = []
     with open(path, encoding="utf-8") as fh:
         for n, line in enumerate(fh, 1):
@@ -93,32 +126,59 @@ def _read_jsonl(path: str) -> list[dict]:
                 continue
             try:
                 row = json.loads(line)
-            except json.JSONDecodeError as err:
+            except (json.JSONDecodeError, RecursionError) as err:
                 raise InputError(f"manifest {path} line {n}: not valid JSON ({err})") from None
             if not isinstance(row, dict):
-                raise InputError(f"manifest {path} line {n}: expected a JSON object")
-            rows.append(row)
+                raise InputError(f"manifest {path} line {n}: expected a JSON object with a 'path', got {type(row).__name__}")
+            rows.append((n, row))
     return rows
+
+
+def _read_csv(path: str) -> list[tuple[int, dict]]:
+    rows = []
+    with open(path, newline="", encoding="utf-8") as fh:
+        reader = csv.DictReader(fh)
+        try:
+            for row in reader:
+                if None in row:
+                    raise InputError(f"manifest {path} line {reader.line_num}: more fields than the header has columns")
+                rows.append((reader.line_num, row))
+        except csv.Error as err:
+            raise InputError(f"manifest {path} line {reader.line_num}: malformed CSV ({err})") from None
+    return rows
+
+
+def _read_parquet(path: str) -> list[tuple[int, dict]]:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    try:
+        table = pq.read_table(path)
+    except (pa.ArrowException, ValueError) as err:
+        raise InputError(f"manifest {path}: not a readable Parquet table ({err})") from None
+    return [(i + 1, row) for i, row in enumerate(table.to_pylist())]
 
 
 def _to_ref(index: int, row: dict) -> AssetRef:
     path = row.get("path", "")
     uid = row.get("uid", "")
     source = row.get("source", "") or path
-    error = ""
+    error, key = "", ""
     if not path:
         error = "manifest row has an empty 'path'"
     elif "://" in path:
         error = f"remote path {path!r}: download assets first; only local files are read"
-    elif not os.path.isfile(path):
-        error = f"file not found: {path}"
-    digest = ""
-    if not error and not uid:
+    elif not uid:
         try:
-            digest = file_digest(path)[:32]
+            st = os.stat(path)
+            key = f"file:{os.path.abspath(path)}:{st.st_size}:{st.st_mtime_ns}"
         except OSError as err:
-            error = f"cannot read file: {err.strerror or err}"
-    asset_id = uid or digest or "missing-" + hashlib.sha256(path.encode()).hexdigest()[:24]
-    return AssetRef(input_index=index, asset_id=asset_id, path=path, source=source, license=row.get("license", ""), uid=uid, error=error)
+            error = f"file not found: {path}" if isinstance(err, FileNotFoundError) else f"cannot read file: {err.strerror or err}"
+    asset_id = uid
+    if error and not uid:
+        asset_id = "missing-" + hashlib.sha256(path.encode("utf-8", "surrogatepass")).hexdigest()[:24]
+    key = f"uid:{uid}" if uid else key or f"error:{asset_id}"
+    return AssetRef(input_index=index, asset_id=asset_id, path=path, source=source, license=row.get("license", ""),
+                    uid=uid, error=error, work_key=key)
 
 

@@ -36,7 +36,7 @@ def run_guarded(fn: Callable[..., Any], *args, limits: GuardLimits | None) -> An
     the function runs in this process (for debugging and for callers that isolate otherwise).
     """
     if limits is None:
-        return fn(*args)
+        return call_as_asset(fn, *args)
     read_fd, write_fd = os.pipe()
     pid = os.fork()
     if pid == 0:  # child
@@ -77,15 +77,9 @@ def _child(fn, args, limits: GuardLimits, fd: int) -> None:
         signal.alarm(int(limits.timeout_s) + 10)
         _limit_memory(limits.max_memory_bytes)
         try:
-            result = ("ok", fn(*args))
+            result = ("ok", call_as_asset(fn, *args, memory_limit=limits.max_memory_bytes))
         except AssetError as err:
             result = ("raise", err)
-        except MemoryError:
-            result = ("raise", AssetError(f"ran out of memory (per-asset limit {limits.max_memory_bytes / 2**30:.1f} GiB, --max-memory-gb)"))
-        except Exception as err:  # an unexpected bug: keep the traceback's last line for the reason
-            tb = traceback.extract_tb(err.__traceback__)[-1]
-            where = f"{os.path.basename(tb.filename)}:{tb.lineno}"
-            result = ("raise", AssetError(f"internal error {type(err).__name__}: {err} (at {where})"))
         data = pickle.dumps(result, protocol=pickle.HIGHEST_PROTOCOL)
         view = memoryview(data)
         while view:
@@ -95,6 +89,29 @@ def _child(fn, args, limits: GuardLimits, fd: int) -> None:
         code = 1
     finally:
         os._exit(code)
+
+
+def call_as_asset(fn: Callable[..., Any], *args, memory_limit: int | None = None) -> Any:
+    """``fn(*args)`` with every exception turned into this asset's AssetError (isolated or not).
+
+    A MemoryError is "ran out of memory"; a RecursionError "nested too deeply"; anything else is an
+    ``internal error`` (a bug to fix) naming the exception type, its message (or, when it has none,
+    that it had none) and the line that raised it.
+    """
+    try:
+        return fn(*args)
+    except AssetError:
+        raise
+    except MemoryError:
+        limit = f"per-asset limit {memory_limit / 2**30:.1f} GiB, --max-memory-gb" if memory_limit else "no per-asset limit: --no-isolate"
+        raise AssetError(f"ran out of memory ({limit})") from None
+    except RecursionError:
+        raise AssetError("input nested too deeply (RecursionError)") from None
+    except Exception as err:  # an unexpected bug: keep the traceback's last line for the reason
+        tb = traceback.extract_tb(err.__traceback__)[-1]
+        where = f"{os.path.basename(tb.filename)}:{tb.lineno}"
+        detail = str(err) or "(no message)"
+        raise AssetError(f"internal error {type(err).__name__}: {detail} (at {where})") from None
 
 
 def _limit_memory(extra: int) -> None:

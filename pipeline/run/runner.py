@@ -1,7 +1,8 @@
 """A run: inputs -> normalize -> (sample + labels) -> packed Parquet files -> assets.parquet + manifest.
 
-Phases, each a set of independent tasks on an executor (in-process or Dask):
-1. normalize every distinct asset id not yet committed under ``_work/normalize-<hash>``;
+Phases, each a set of independent tasks on an executor (in-process or Dask), in batches of assets
+(one task, one piece file and one log append per batch; see ``workdir``):
+1. normalize every distinct input not yet committed under ``_work/normalize-<hash>``;
 2. mark duplicates over the whole input order (driver; needs the global order);
 3. sample + label every ok, non-duplicate asset not yet committed under ``_work/sample-<hash>``;
 4. pack the committed pieces, in input order, into ``meshes/`` and ``shards/`` files of about
@@ -12,9 +13,7 @@ Tasks read their own inputs and return small records; the arrays travel through 
 
 from __future__ import annotations
 
-import glob
 import hashlib
-import json
 import os
 import time
 from collections import Counter
@@ -33,9 +32,11 @@ from pipeline.format.layout import file_digest
 from pipeline.io.inputs import AssetRef, expand_inputs
 from pipeline.run.normalize import NormalizeConfig, mark_duplicates, normalize_asset, preload
 from pipeline.format.codec import SampleConfig, warm_up
-from pipeline.run.workdir import StageDir, config_hash, write_json_atomic
+from pipeline.run.outdir import prepare_out_dir, remove_unlisted
+from pipeline.run.workdir import StageDir, config_hash, library_versions, name_hash, stage_code_version, write_json_atomic
 
 REF_FIELDS = ("asset_id", "source", "path", "license", "uid", "input_index")
+MAX_BATCH = 64  # assets per task at most (fewer when there are few assets per worker)
 _GUARD_FIELDS = ("timeout_s", "max_memory_gb", "isolate")  # decide failures of bad assets, not content
 
 
@@ -92,18 +93,34 @@ def _reason_kind(reason: str) -> str:
 # --------------------------------------------------------------------------------------------- tasks
 
 
-def normalize_task(ref: AssetRef, stage: StageDir, config: NormalizeConfig) -> dict:
-    """Worker side: normalize one asset, commit its mesh piece and record; return the record."""
+def normalize_task(batch: list[AssetRef], stage: StageDir, config: NormalizeConfig) -> list[dict]:
+    """Worker side: normalize a batch of assets, write their meshes as one piece; return their log entries."""
     preload()
-    record, mesh = normalize_asset(ref, config)
-    stored = {k: v for k, v in record.items() if k not in REF_FIELDS}
-    row = fmt.mesh_row(ref.asset_id, mesh.vertices, mesh.faces, mesh.center, mesh.scale) if mesh else None
-    stage.commit(ref.asset_id, stored, row)
-    return stored
+    rows, entries = [], []
+    for ref in batch:
+        record, mesh = normalize_asset(ref, config)
+        stored = {k: v for k, v in record.items() if k not in REF_FIELDS or k == "asset_id"}
+        entry = {"k": ref.work_key, "r": stored}
+        if mesh is not None:
+            entry["i"] = len(rows)
+            rows.append(fmt.mesh_row(record["asset_id"], mesh.vertices, mesh.faces, mesh.center, mesh.scale))
+        entries.append(entry)
+    _attach_piece(stage, [r.work_key for r in batch], rows, entries)
+    return entries
 
 
-def sample_task(asset_id: str, meshes: StageDir, stage: StageDir, config: SampleConfig, normalize: NormalizeConfig) -> dict:
-    """Worker side: sample + label one normalized asset under the guard; commit; return its stats.
+def _attach_piece(stage: StageDir, keys: list[str], rows: list[dict], entries: list[dict]) -> None:
+    if rows:
+        piece = stage.write_piece(keys, rows)
+        for e in entries:
+            if "i" in e:
+                e["p"] = piece
+
+
+def sample_task(batch: list[tuple], meshes: StageDir, stage: StageDir, config: SampleConfig,
+                normalize: NormalizeConfig) -> list[dict]:
+    """Worker side: sample + label a batch of (asset_id, mesh entry) under the guard, one asset at a
+    time; write the batch's rows as one piece; return their log entries.
 
     The guarded child only computes (numpy/numba); Parquet I/O stays in the worker process, since
     Arrow's allocator and thread pool are not safe to use in a child forked from a threaded process.
@@ -113,35 +130,45 @@ def sample_task(asset_id: str, meshes: StageDir, stage: StageDir, config: Sample
 
     preload()
     warm_up()
-    start = time.perf_counter()
-    (mesh,) = meshes.read_piece(asset_id).to_pylist()
-    vertices, faces = fmt.decode_mesh_row(mesh)
-    try:
-        row = run_guarded(sample_row, asset_id, vertices, faces, mesh["center"], mesh["scale"], config,
-                          limits=normalize.limits())
-        record = {"status": AssetStatus.OK, **row_stats(row)}
-    except AssetError as err:
-        row, record = None, {"status": AssetStatus.FAILED, "reason": f"sample stage: {err}"}
-    record["sample_seconds"] = round(time.perf_counter() - start, 4)
-    stage.commit(asset_id, record, row)
-    return record
+    rows, entries = [], []
+    for asset_id, mesh_entry in batch:
+        start = time.perf_counter()
+        mesh = meshes.read_piece_row(mesh_entry)
+        vertices, faces = fmt.decode_mesh_row(mesh)
+        try:
+            row = run_guarded(sample_row, asset_id, vertices, faces, mesh["center"], mesh["scale"], config,
+                              limits=normalize.limits())
+            record = {"status": AssetStatus.OK, **row_stats(row)}
+        except AssetError as err:
+            row, record = None, {"status": AssetStatus.FAILED, "reason": f"sample stage: {err}"}
+        record["sample_seconds"] = round(time.perf_counter() - start, 4)
+        entry = {"k": asset_id, "r": record}
+        if row is not None:
+            entry["i"] = len(rows)
+            rows.append(row)
+        entries.append(entry)
+    _attach_piece(stage, [a for a, _ in batch], rows, entries)
+    return entries
 
 
 def pack_task(job: dict, stage: StageDir, row_group: int) -> dict:
-    """Worker side: concatenate committed pieces into one file (skipped when already identical)."""
+    """Worker side: concatenate committed rows into one file.
+
+    Skipped only when the file the previous manifest lists has the same members, was made from the
+    same stage folder (same config, code and library versions: ``stage``) and still has its checksum.
+    """
     path = job["abs_path"]
     members = job["asset_ids"]
     previous = job.get("previous")
-    if previous and os.path.exists(path) and previous.get("members") == _members_hash(members):
-        if file_digest(path) == previous.get("sha256"):
-            return previous
-    tables = [stage.read_piece(a) for a in members]
-    table = pa.concat_tables(tables).replace_schema_metadata(stage.schema.metadata)
+    if (previous and os.path.exists(path) and previous.get("members") == _members_hash(members)
+            and previous.get("stage") == stage.name and file_digest(path) == previous.get("sha256")):
+        return previous
+    table = stage.read_rows(job["locations"]).replace_schema_metadata(stage.schema.metadata)
     fmt.write_table_atomic(table, path, row_group_size=row_group)
     meta = pq.ParquetFile(path).metadata
     return {"path": job["path"], "rows": meta.num_rows, "row_groups": meta.num_row_groups,
             "bytes": os.path.getsize(path), "sha256": file_digest(path), "members": _members_hash(members),
-            "first_asset": members[0], "last_asset": members[-1]}
+            "first_asset": members[0], "last_asset": members[-1], "stage": stage.name}
 
 
 def _members_hash(asset_ids: list[str]) -> str:
@@ -152,30 +179,33 @@ def _members_hash(asset_ids: list[str]) -> str:
 
 
 def run(inputs: list[str], out_dir: str, config: RunConfig, executor=None, *, retry_failed: bool = False,
-        progress: bool = True) -> Summary:
-    """Run every stage over ``inputs`` into ``out_dir``; resumable and deterministic."""
+        progress: bool = True, force: bool = False) -> Summary:
+    """Run every stage over ``inputs`` into ``out_dir``; resumable and deterministic.
+
+    Raises ``OutDirError`` (before any work) when ``out_dir`` holds files of unknown origin or the
+    output of another stage, unless ``force``; ``InputError`` for unusable inputs.
+    """
     executor = executor or LocalExecutor()
     started = time.perf_counter()
-    os.makedirs(out_dir, exist_ok=True)
-    _remove_temporaries(out_dir)
     refs = expand_inputs(inputs)
-    distinct = list({r.asset_id: r for r in reversed(refs)}.values())[::-1]
+    prepare_out_dir(out_dir, writes_shards=config.sample is not None, force=force)
+    distinct = list({r.work_key: r for r in reversed(refs)}.values())[::-1]
     norm_stage = StageDir(out_dir, "normalize", config.normalize_key(), fmt.MESHES_SCHEMA)
+    norm_stage.load()
 
-    todo = [r for r in distinct if _needs_run(norm_stage, r.asset_id, retry_failed)]
+    todo = [r for r in distinct if _needs_run(norm_stage, r.work_key, retry_failed)]
     ran = {"normalize tasks run": len(todo)}
-    for ref, result in _tasks(executor, normalize_task, todo, norm_stage, config.normalize,
-                              key=lambda r: r.asset_id, desc="normalize", progress=progress):
-        if isinstance(result, TaskDied):
-            norm_stage.commit(ref.asset_id, {"status": AssetStatus.FAILED, "reason": result.reason}, None)
-    stored = {r.asset_id: norm_stage.read_record(r.asset_id) for r in distinct}
-    records = [{**stored[r.asset_id], **{k: getattr(r, k) for k in REF_FIELDS}} for r in refs]
+    _run_stage(executor, normalize_task, todo, lambda r: r.work_key, norm_stage, (norm_stage, config.normalize),
+               lambda r, reason: _died_record(r, reason), "normalize", progress)
+    records = [{**{k: getattr(r, k) for k in REF_FIELDS}, **norm_stage.record(r.work_key)} for r in refs]
+    for r, ref in zip(records, refs):
+        r["_mesh"] = norm_stage.entries[ref.work_key]
     mark_duplicates(records)
     ok = [r for r in records if r["status"] == AssetStatus.OK]
 
-    files = {"meshes": _pack(executor, ok, norm_stage, out_dir, layout.MESHES_DIR, "meshes",
+    files = {"meshes": _pack(executor, ok, norm_stage, out_dir, layout.MESH_FILE,
                              lambda r: 12 * (r["n_vertices"] + r["n_faces"]), config.shard_bytes,
-                             layout.MESH_ROW_GROUP, progress)}
+                             layout.MESH_ROW_GROUP, progress, key=lambda r: r["_mesh"]["k"])}
     _assign(ok, files["meshes"], "mesh_file")
 
     if config.sample is not None:
@@ -185,7 +215,7 @@ def run(inputs: list[str], out_dir: str, config: RunConfig, executor=None, *, re
     _write_assets(out_dir, records)
     manifest = _manifest(records, files, config)
     write_json_atomic(os.path.join(out_dir, layout.MANIFEST_FILE), manifest, indent=2)
-    _remove_unlisted(out_dir, files)
+    remove_unlisted(out_dir, files)
     wall = time.perf_counter() - started
     summary = _summary(records, out_dir, files, wall, executor)
     summary.timing.update(ran)
@@ -194,28 +224,61 @@ def run(inputs: list[str], out_dir: str, config: RunConfig, executor=None, *, re
     return summary
 
 
-def _needs_run(stage: StageDir, asset_id: str, retry_failed: bool) -> bool:
-    if not stage.done(asset_id):
+def _needs_run(stage: StageDir, key: str, retry_failed: bool) -> bool:
+    if not stage.done(key):
         return True
-    return retry_failed and stage.read_record(asset_id).get("status") == AssetStatus.FAILED
+    return retry_failed and stage.record(key).get("status") == AssetStatus.FAILED
+
+
+def batch_size(n_items: int, n_workers: int) -> int:
+    """Assets per task: 1 while there are few per worker (balance), up to MAX_BATCH for millions."""
+    return max(1, min(MAX_BATCH, n_items // (8 * max(n_workers, 1))))
+
+
+def _run_stage(executor, fn, items, key_of, stage: StageDir, args: tuple, died, desc: str, progress: bool) -> None:
+    """Run ``fn`` over ``items`` in batches and append each batch's entries to the stage's log.
+
+    A batch whose worker died is split and its items run alone, so only the asset that kills
+    workers ends failed (``died(item, reason)`` is its record).
+    """
+    size = batch_size(len(items), getattr(executor, "n_workers", 1))
+    batches = [items[i:i + size] for i in range(0, len(items), size)]
+    while batches:
+        retry = []
+        for batch, result in _tasks(executor, fn, batches, *args, key=lambda b: name_hash("\n".join(map(key_of, b))),
+                                    desc=desc, progress=progress, size=len):
+            if not isinstance(result, TaskDied):
+                stage.append(result)
+            elif len(batch) > 1:
+                retry.extend([item] for item in batch)
+            else:
+                stage.append([{"k": key_of(batch[0]), "r": died(batch[0], result.reason)}])
+        batches = retry
+
+
+def _died_record(ref: AssetRef, reason: str) -> dict:
+    from pipeline.run.normalize import _digest
+
+    digest = "" if ref.error else _digest(ref.path, 1 << 62)
+    asset_id = ref.asset_id or digest[:32] or "unread-" + name_hash(ref.path)[:24]
+    return {"asset_id": asset_id, "status": AssetStatus.FAILED, "reason": reason}
 
 
 def _run_sample(executor, records, norm_stage, out_dir, config: RunConfig, retry_failed, progress) -> tuple[list[dict], int]:
     stage = StageDir(out_dir, "sample", config.sample_key(), fmt.SHARD_SCHEMA)
+    stage.load()
     ok = [r for r in records if r["status"] == AssetStatus.OK]
-    todo = [r["asset_id"] for r in ok if _needs_run(stage, r["asset_id"], retry_failed)]
-    for asset_id, result in _tasks(executor, sample_task, todo, norm_stage, stage, config.sample, config.normalize,
-                                   key=str, desc="sample", progress=progress):
-        if isinstance(result, TaskDied):
-            stage.commit(asset_id, {"status": AssetStatus.FAILED, "reason": f"sample stage: {result.reason}"}, None)
+    todo = [(r["asset_id"], r["_mesh"]) for r in ok if _needs_run(stage, r["asset_id"], retry_failed)]
+    _run_stage(executor, sample_task, todo, lambda item: item[0], stage, (norm_stage, stage, config.sample, config.normalize),
+               lambda item, reason: {"status": AssetStatus.FAILED, "reason": f"sample stage: {reason}"}, "sample", progress)
     for r in ok:
-        rec = stage.read_record(r["asset_id"])
+        rec = stage.record(r["asset_id"])
         if rec["status"] == AssetStatus.FAILED:
             r["status"], r["reason"] = AssetStatus.FAILED, rec["reason"]
         r.update({k: v for k, v in rec.items() if k not in ("status", "reason")})
     sampled = [r for r in ok if r["status"] == AssetStatus.OK]
-    shards = _pack(executor, sampled, stage, out_dir, layout.SHARDS_DIR, "shard", lambda r: r["row_bytes"],
-                   config.shard_bytes, fmt.SHARD_ROW_GROUP, progress)
+    shards = _pack(executor, sampled, stage, out_dir, layout.SHARD_FILE, lambda r: r["row_bytes"],
+                   config.shard_bytes, fmt.SHARD_ROW_GROUP, progress, key=lambda r: r["asset_id"])
     _assign(sampled, shards, "shard_file")
     return shards, len(todo)
 
@@ -228,13 +291,21 @@ def _assign(records: list[dict], files: list[dict], column: str) -> None:
             by_id[a][column] = f["path"]
 
 
-def _tasks(executor, fn, items, *args, key, desc: str, progress: bool, unit: str = "asset"):
-    """Run ``fn`` over items with a progress bar (done, failed, rate, ETA); yield (item, result)."""
+def _tasks(executor, fn, items, *args, key, desc: str, progress: bool, unit: str = "asset", size=lambda item: 1):
+    """Run ``fn`` over items with a progress bar (done, failed, rate, ETA); yield (item, result).
+
+    ``size(item)`` is how many units (assets) an item holds; a result may be a list of log entries."""
     failed = 0
-    with tqdm(total=len(items), desc=desc, unit=unit, dynamic_ncols=True, disable=not progress or not items) as bar:
+    total = sum(size(i) for i in items)
+    with tqdm(total=total, desc=desc, unit=unit, dynamic_ncols=True, disable=not progress or not items) as bar:
         for item, result in executor.map_unordered(fn, items, *args, key=key):
-            failed += isinstance(result, TaskDied) or (isinstance(result, dict) and result.get("status") == AssetStatus.FAILED)
-            bar.update(1)
+            if isinstance(result, TaskDied):
+                failed += size(item)
+            elif isinstance(result, list):
+                failed += sum(e["r"].get("status") == AssetStatus.FAILED for e in result)
+            elif isinstance(result, dict):
+                failed += result.get("status") == AssetStatus.FAILED
+            bar.update(size(item))
             bar.set_postfix(failed=failed, refresh=False)
             yield item, result
 
@@ -252,16 +323,19 @@ def pack_groups(sizes: list[int], target: int) -> list[range]:
     return groups
 
 
-def _pack(executor, records, stage, out_dir, folder, prefix, size_of, target, row_group, progress) -> list[dict]:
+def _pack(executor, records, stage, out_dir, name_format, size_of, target, row_group, progress, key) -> list[dict]:
     records = sorted(records, key=lambda r: r["input_index"])
+    folder = name_format.split("/", 1)[0]
     previous = {f["path"]: f for f in _previous_files(out_dir).get(folder, [])}
     jobs = []
     for n, group in enumerate(pack_groups([size_of(r) for r in records], target)):
-        rel = f"{folder}/{prefix}-{n:05d}.parquet"
-        jobs.append({"path": rel, "abs_path": os.path.join(out_dir, rel),
+        rel = name_format.format(n)
+        keys = [key(records[i]) for i in group]
+        jobs.append({"path": rel, "abs_path": os.path.join(out_dir, rel), "keys": keys,
+                     "locations": [stage.entries[k] for k in keys],
                      "asset_ids": [records[i]["asset_id"] for i in group], "previous": previous.get(rel)})
     done = {}
-    for job, info in _tasks(executor, pack_task, jobs, stage, row_group, key=lambda j: f"{config_hash(j)}",
+    for job, info in _tasks(executor, pack_task, jobs, stage, row_group, key=lambda j: name_hash(j["path"] + ":" + _members_hash(j["asset_ids"])),
                             desc=f"pack {folder}", progress=progress, unit="file"):
         if isinstance(info, TaskDied):
             raise RuntimeError(f"packing {job['path']} failed: {info.reason}")
@@ -270,14 +344,10 @@ def _pack(executor, records, stage, out_dir, folder, prefix, size_of, target, ro
 
 
 def _previous_files(out_dir: str) -> dict:
-    path = os.path.join(out_dir, layout.MANIFEST_FILE)
-    if not os.path.exists(path):
-        return {}
-    try:
-        with open(path) as fh:
-            return json.load(fh).get("files", {})
-    except (OSError, json.JSONDecodeError):
-        return {}
+    from pipeline.run.outdir import previous_manifest
+
+    files = previous_manifest(out_dir).get("files")
+    return files if isinstance(files, dict) else {}
 
 
 def _write_assets(out_dir: str, records: list[dict]) -> None:
@@ -302,23 +372,6 @@ def code_version() -> str:
     return f"{v}+g{sha}" if sha else v
 
 
-CONTENT_LIBRARIES = ("numpy", "numba", "pyarrow", "trimesh", "DracoPy", "pymeshlab", "manifold3d")
-
-
-def library_versions() -> dict:
-    """Versions of the libraries that decide the bytes written (numpy's sampling streams, Parquet
-    encoding, parsers): the same code and these versions give the same files."""
-    from importlib.metadata import PackageNotFoundError, version
-
-    out = {}
-    for name in CONTENT_LIBRARIES:
-        try:
-            out[name] = version(name)
-        except PackageNotFoundError:
-            out[name] = None
-    return out
-
-
 def _manifest(records: list[dict], files: dict, config: RunConfig) -> dict:
     counts = Counter(r["status"] for r in records)
     shards = files.get("shards", [])
@@ -326,6 +379,7 @@ def _manifest(records: list[dict], files: dict, config: RunConfig) -> dict:
         "format": "lato-dataset",
         "schema_version": fmt.SCHEMA_VERSION,
         "code_version": code_version(),
+        "stage_code_version": stage_code_version(),
         "libraries": library_versions(),
         "config": config.to_dict(),
         "config_hash": config.content_hash(),
@@ -340,21 +394,6 @@ def _manifest(records: list[dict], files: dict, config: RunConfig) -> dict:
             "mesh_files": len(files["meshes"]), "mesh_bytes": sum(f["bytes"] for f in files["meshes"]),
         },
     }
-
-
-def _remove_temporaries(out_dir: str) -> None:
-    for pattern in ("*.tmp*", f"{layout.MESHES_DIR}/*.tmp-*", f"{layout.SHARDS_DIR}/*.tmp-*"):
-        for p in glob.glob(os.path.join(out_dir, pattern)):
-            os.remove(p)
-
-
-def _remove_unlisted(out_dir: str, files: dict) -> None:
-    """Delete stale data files a previous run left (e.g. more shards than this run has)."""
-    for folder in (layout.MESHES_DIR, layout.SHARDS_DIR):
-        listed = {f["path"] for group in files.values() for f in group}
-        for p in glob.glob(os.path.join(out_dir, folder, "*.parquet")):
-            if os.path.relpath(p, out_dir) not in listed:
-                os.remove(p)
 
 
 def _summary(records, out_dir, files, wall, executor) -> Summary:

@@ -1,18 +1,28 @@
-"""Committed per-asset work under ``DIR/_work``: what makes runs resumable and deterministic.
+"""Committed work under ``DIR/_work``: what makes runs resumable and deterministic.
 
-Each stage keeps, per asset, a one-row Parquet piece (the mesh, or the shard row) and a JSON record;
-the record is renamed into place last, so an asset counts as done exactly when its record exists,
-and a half-written piece is never used. Stage folders are named by the hash of the configuration
-that decides their content, so a run with another config never mixes with this one's work, and
-re-sampling with a new sample config reuses the normalize stage's meshes (no GLB is read again).
+Each stage keeps ``_work/<stage>-<key hash>/``:
+
+- ``pieces/<batch hash>.parquet``: the rows (meshes, or shard rows) of one task batch, written to a
+  temporary name and renamed into place by the task;
+- ``log.jsonl``: one line per committed asset, ``{"k": work key, "r": record, "p": piece, "i": row}``,
+  appended by the driver only (one writer), after the task that wrote the piece returned. An asset
+  counts as done exactly when its line is complete; a torn last line (a killed driver) is ignored.
+  The driver reads the whole log in one pass (``load``): resume state is one file, not two per asset.
+
+The folder name hashes everything that decides the bytes: the stage's config, the schema version,
+the code of the stages (``stage_code_version``) and the libraries' versions (``library_versions``).
+A run after any of them changed starts a fresh folder and recomputes. No file name is ever built from
+an asset id or uid (a uid may hold ``/``, ``..`` or 300 characters): pieces are named by a hash.
 """
 
 from __future__ import annotations
 
+import glob
 import hashlib
 import json
 import os
 import uuid
+from functools import lru_cache
 
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -20,6 +30,12 @@ import pyarrow.parquet as pq
 from pipeline.format import layout
 from pipeline.format import schema as fmt
 
+LOG_FILE = "log.jsonl"
+PIECES_DIR = "pieces"
+CONTENT_LIBRARIES = ("numpy", "numba", "pyarrow", "trimesh", "DracoPy", "pymeshlab", "manifold3d")
+# the modules whose code decides the bytes of the normalize and sample stages
+_STAGE_CODE = ("pipeline/geometry/*.py", "pipeline/format/codec.py", "pipeline/format/schema.py", "pipeline/io/*.py",
+               "pipeline/run/normalize.py", "pipeline/run/topology.py", "pipeline/errors.py")
 
 
 def config_hash(config: dict) -> str:
@@ -28,48 +44,133 @@ def config_hash(config: dict) -> str:
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
+def name_hash(text: str) -> str:
+    """A file-name-safe 32-hex-digit name for any string (asset ids, work keys, batches)."""
+    return hashlib.sha256(text.encode("utf-8", "surrogatepass")).hexdigest()[:32]
+
+
+@lru_cache(maxsize=1)
+def library_versions() -> dict:
+    """Versions of the libraries that decide the bytes written (numpy's sampling streams, Parquet
+    encoding, parsers): the same code and these versions give the same files."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {}
+    for name in CONTENT_LIBRARIES:
+        try:
+            out[name] = version(name)
+        except PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+@lru_cache(maxsize=1)
+def stage_code_version() -> str:
+    """Package version + sha256 of the source of every module that decides the stages' bytes."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    h = hashlib.sha256()
+    for pattern in _STAGE_CODE:
+        for path in sorted(glob.glob(os.path.join(root, pattern))):
+            h.update(os.path.relpath(path, root).encode() + b"\0")
+            with open(path, "rb") as fh:
+                h.update(fh.read())
+    try:
+        v = version("lato-data")
+    except PackageNotFoundError:
+        v = "0+unknown"
+    return f"{v}+src.{h.hexdigest()[:12]}"
+
+
+def stage_key(config: dict) -> dict:
+    """What names a stage folder: its config plus the versions of the code and libraries."""
+    return {"config": config, "code": stage_code_version(), "libraries": library_versions()}
+
+
 class StageDir:
-    """One stage's committed pieces and records: ``DIR/_work/<stage>-<hash>/``."""
+    """One stage's committed pieces and log: ``DIR/_work/<stage>-<hash>/``."""
 
     def __init__(self, out_dir: str, stage: str, config: dict, schema: pa.Schema):
-        self.root = os.path.join(out_dir, layout.WORK_DIR, f"{stage}-{config_hash(config)}")
+        self.name = f"{stage}-{config_hash(stage_key(config))}"
+        self.root = os.path.join(out_dir, layout.WORK_DIR, self.name)
         self.schema = schema
-        os.makedirs(os.path.join(self.root, "records"), exist_ok=True)
-        os.makedirs(os.path.join(self.root, "pieces"), exist_ok=True)
+        os.makedirs(os.path.join(self.root, PIECES_DIR), exist_ok=True)
+        self.log_path = os.path.join(self.root, LOG_FILE)
+        self.entries: dict[str, dict] = {}
 
-    def _record_path(self, asset_id: str) -> str:
-        return os.path.join(self.root, "records", f"{_safe(asset_id)}.json")
+    # ---- driver side
 
-    def piece_path(self, asset_id: str) -> str:
-        return os.path.join(self.root, "pieces", f"{_safe(asset_id)}.parquet")
+    def load(self) -> dict[str, dict]:
+        """Every committed entry by work key, read in one pass (last line wins; a torn line is ignored)."""
+        self.entries = {}
+        if os.path.exists(self.log_path):
+            with open(self.log_path, "rb") as fh:
+                for line in fh:
+                    if not line.endswith(b"\n"):
+                        break  # the driver died mid-append: that asset is not committed
+                    try:
+                        entry = json.loads(line)
+                    except ValueError:
+                        continue
+                    self.entries[entry["k"]] = entry
+        return self.entries
 
-    def done(self, asset_id: str) -> bool:
-        return os.path.exists(self._record_path(asset_id))
+    def done(self, key: str) -> bool:
+        return key in self.entries
 
-    def read_record(self, asset_id: str) -> dict:
-        with open(self._record_path(asset_id)) as fh:
-            return json.load(fh)
+    def record(self, key: str) -> dict:
+        return self.entries[key]["r"]
 
-    def commit(self, asset_id: str, record: dict, row: dict | None) -> None:
-        """Write the piece (when there is one), then the record, each atomically."""
-        if row is not None:
-            table = fmt.table_from_rows([row], self.schema)
-            fmt.write_table_atomic(table, self.piece_path(asset_id), codec="none")  # temporary: speed over size
-        write_json_atomic(self._record_path(asset_id), record)
+    def append(self, entries: list[dict]) -> None:
+        """Commit a batch of entries (the task that wrote their piece has returned)."""
+        if not entries:
+            return
+        blob = "".join(json.dumps(e, sort_keys=True, separators=(",", ":")) + "\n" for e in entries)
+        with open(self.log_path, "a") as fh:
+            fh.write(blob)
+            fh.flush()
+        for e in entries:
+            self.entries[e["k"]] = e
 
-    def read_piece(self, asset_id: str) -> pa.Table:
-        return pq.read_table(self.piece_path(asset_id), schema=self.schema)
+    # ---- task side
+
+    def write_piece(self, batch_keys: list[str], rows: list[dict]) -> str:
+        """Write a batch's rows as one piece, one row group per row (atomically); returns its name
+        relative to the stage folder."""
+        rel = f"{PIECES_DIR}/{name_hash(chr(10).join(batch_keys))}.parquet"
+        fmt.write_table_atomic(fmt.table_from_rows(rows, self.schema), os.path.join(self.root, rel), codec="none",
+                               row_group_size=1)
+        return rel
+
+    def read_rows(self, locations: list[dict]) -> pa.Table:
+        """The committed rows at ``locations`` (log entries with "p" and "i"), in that order."""
+        files: dict[str, pq.ParquetFile] = {}
+        parts = []
+        for e in locations:
+            if e["p"] not in files:
+                files[e["p"]] = pq.ParquetFile(os.path.join(self.root, e["p"]))
+            parts.append(files[e["p"]].read_row_group(e["i"]))
+        for f in files.values():
+            f.close()
+        return pa.concat_tables([p.cast(self.schema) for p in parts])
+
+    def read_piece_row(self, entry: dict) -> dict:
+        return self.read_rows([entry]).to_pylist()[0]
+
+    def __getstate__(self) -> dict:
+        """Tasks get the folder, never the driver's million-entry index."""
+        return {**self.__dict__, "entries": {}}
 
 
 def write_json_atomic(path: str, value: dict, indent: int | None = None) -> None:
     """Write JSON (sorted keys, so the bytes are deterministic) under a temporary name, then rename."""
-    tmp = f"{path}.tmp-{uuid.uuid4().hex[:8]}"
-    with open(tmp, "w") as fh:
-        json.dump(value, fh, indent=indent, sort_keys=True)
-        fh.write("\n")
-    os.replace(tmp, path)
-
-
-def _safe(asset_id: str) -> str:
-    """A file name for any id (uids may hold '/'): percent-escape what a path cannot hold."""
-    return "".join(c if c.isalnum() or c in "-_." else f"%{ord(c):02X}" for c in asset_id)
+    tmp = f"{path}{layout.TMP_MARK}{uuid.uuid4().hex[:8]}"
+    try:
+        with open(tmp, "w") as fh:
+            json.dump(value, fh, indent=indent, sort_keys=True)
+            fh.write("\n")
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)

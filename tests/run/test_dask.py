@@ -49,8 +49,8 @@ def test_local_cluster_output_is_identical_to_in_process(reference, tmp_path):
 def _wait_for_records(out: Path, stage: str, n: int, proc, timeout=120):
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        dirs = list((out / "_work").glob(f"{stage}-*/records")) if (out / "_work").exists() else []
-        if dirs and len(os.listdir(dirs[0])) >= n:
+        logs = list((out / "_work").glob(f"{stage}-*/log.jsonl")) if (out / "_work").exists() else []
+        if logs and logs[0].read_bytes().count(b"\n") >= n:  # committed assets: one complete log line each
             return
         if proc.poll() is not None:
             pytest.fail(f"the run ended before it could be interrupted (rc={proc.returncode})")
@@ -97,16 +97,13 @@ def test_real_cluster_survives_a_killed_worker_and_a_hanging_asset(tmp_path):
         client = distributed.Client(address, timeout=60)
         client.wait_for_workers(2, timeout=60)
 
-        # a glTF whose buffer is a FIFO inside its own folder: reading it blocks forever
+        # an asset that takes far longer than --timeout: 1.5M OBJ faces through the Python reader
+        # (a FIFO buffer no longer hangs: the resolver refuses anything but a regular file)
         hang = tmp_path / "hang"
         hang.mkdir()
-        os.mkfifo(hang / "buffer.bin")
-        (hang / "scene.gltf").write_text(json.dumps({
-            "asset": {"version": "2.0"}, "scenes": [{"nodes": [0]}], "nodes": [{"mesh": 0}],
-            "meshes": [{"primitives": [{"attributes": {"POSITION": 0}}]}],
-            "accessors": [{"bufferView": 0, "componentType": 5126, "count": 3, "type": "VEC3"}],
-            "bufferViews": [{"buffer": 0, "byteLength": 36}], "buffers": [{"uri": "buffer.bin", "byteLength": 36}]}))
-        inputs = [str(SAMPLE_MANIFEST), str(hang / "scene.gltf")]
+        with open(hang / "scene.obj", "w") as fh:
+            fh.write("v 0 0 0\nv 1 0 0\nv 0 1 0\n" + "f 1 2 3\n" * 1_500_000)
+        inputs = [str(SAMPLE_MANIFEST), str(hang / "scene.obj")]
 
         ref = tmp_path / "ref"
         assert main(_args(ref, "--workers", "0", "--timeout", "3", inputs=inputs)) == 0
@@ -118,7 +115,7 @@ def test_real_cluster_survives_a_killed_worker_and_a_hanging_asset(tmp_path):
         assert run.wait(timeout=300) == 0
         assert _data_files(out) == _data_files(ref)
         assets = {r["path"]: r for r in __import__("pyarrow.parquet").parquet.read_table(out / "assets.parquet").to_pylist()}
-        hung = assets[str(hang / "scene.gltf")]
+        hung = assets[str(hang / "scene.obj")]
         assert hung["status"] == "failed" and "timed out after 3 s" in hung["reason"]
         client.close()
     finally:

@@ -161,11 +161,15 @@ def test_manifests(tmp_path, kind):
 
 
 def test_ids_are_content_hashes_and_folders_are_recursive(tmp_path):
+    import hashlib
+
     refs = expand_inputs([str(SAMPLE_CORPUS)])
     assert len(refs) == 17  # every mesh file, the glTF's .bin excluded
-    again = expand_inputs([str(SAMPLE_CORPUS / "glb/trimesh_nested.glb")])
-    assert again[0].asset_id == next(r.asset_id for r in refs if r.path.endswith("trimesh_nested.glb"))
-    assert len(again[0].asset_id) == 32
+    assert all(r.asset_id == "" and r.work_key.startswith("file:") for r in refs)  # the driver reads no asset file
+    path = SAMPLE_CORPUS / "glb/trimesh_nested.glb"
+    (again,) = expand_inputs([str(path)])
+    record, _ = normalize_asset(again, NormalizeConfig())  # the task hashes the bytes
+    assert record["asset_id"] == hashlib.sha256(path.read_bytes()).hexdigest()[:32]
 
 
 def test_outputs_and_show(tmp_path):

@@ -1,0 +1,181 @@
+"""Runs that cannot be fooled: no stale shard data under a new config, no file deleted that the run
+did not write, no stage silently undoing another, no uid turned into a path, no corrupt shard
+reaching a kernel, no option accepted that cannot work. Each test failed before its fix."""
+
+import json
+import os
+import subprocess
+import sys
+
+import pyarrow.parquet as pq
+import pytest
+
+from conftest import REPO, SAMPLE_CORPUS
+from pipeline.cli import main
+
+K = 5000
+FEW = [SAMPLE_CORPUS / p for p in ("glb/trimesh_nested.glb", "stl/trimesh_soup.stl", "off/trimesh_1002_tray_bottom.off")]
+
+
+def shards(out, *extra, inputs=FEW):
+    return main(["shards", *map(str, inputs), "--out", str(out), "--points", str(K), "--workers", "0", "--quiet",
+                 "--max-failed", "-1", *extra])
+
+
+def rows(out, folder="shards"):
+    return [r for f in sorted((out / folder).glob("*.parquet")) for r in pq.read_table(f).to_pylist()]
+
+
+@pytest.mark.parametrize("option", [["--points", str(K + 1)], ["--seed", "7"], ["--resolution", "64"]])
+def test_a_new_sample_config_never_keeps_old_shard_rows(tmp_path, option):
+    out = tmp_path / "out"
+    assert shards(out) == 0
+    assert shards(out, *option) == 0
+    manifest = json.loads((out / "manifest.json").read_text())
+    want = manifest["config"]["sample"]
+    for r in rows(out):
+        assert (r["n_points"], r["seed"], r["base_resolution"]) == (want["n_points"], want["seed"], want["base_resolution"])
+    assert main(["verify", str(out)]) == 0
+
+
+def test_verify_checks_every_rows_config_against_the_manifest(tmp_path, capsys):
+    out = tmp_path / "out"
+    assert shards(out) == 0
+    path = out / "manifest.json"
+    manifest = json.loads(path.read_text())
+    manifest["config"]["sample"]["seed"] = 99
+    path.write_text(json.dumps(manifest))
+    assert main(["verify", str(out)]) == 1
+    assert "made under another sample config: seed 0 != 99" in capsys.readouterr().out
+
+
+def test_files_of_unknown_origin_are_refused_and_never_deleted(tmp_path, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "notes.txt").write_text("mine")
+    (out / "report.tmp").write_text("also mine")
+    assert shards(out) == 2
+    assert "did not write" in capsys.readouterr().err and not (out / "manifest.json").exists()
+    (out / "meshes").mkdir()
+    (out / "meshes" / "other.parquet").write_text("not ours")
+    (out / "shards").mkdir()
+    (out / "shards" / "shard-00042.parquet.tmp").write_text("not ours either")
+    assert shards(out, "--force") == 0
+    for p in ("notes.txt", "report.tmp", "meshes/other.parquet", "shards/shard-00042.parquet.tmp"):
+        assert (out / p).exists(), p
+    assert main(["verify", str(out)]) == 0
+
+
+def test_only_our_own_temporaries_and_stale_files_are_removed(tmp_path):
+    out = tmp_path / "out"
+    assert shards(out, "--shard-bytes", "1") == 0
+    assert len(list((out / "shards").glob("shard-*.parquet"))) == 3
+    (out / "manifest.json.tmp-0123abcd").write_text("a torn write of ours")
+    (out / "shards" / "shard-00000.parquet.tmp-89abcdef").write_text("a torn write of ours")
+    assert shards(out) == 0  # one shard now: the run's own shard-00001/00002 go, the temporaries go
+    assert sorted(p.name for p in (out / "shards").iterdir()) == ["shard-00000.parquet"]
+    assert not (out / "manifest.json.tmp-0123abcd").exists()
+
+
+def test_normalize_into_a_shards_folder_is_refused_or_done_consistently(tmp_path, capsys):
+    out = tmp_path / "out"
+    assert shards(out) == 0
+    before = (out / "shards" / "shard-00000.parquet").read_bytes()
+    args = ["normalize", *map(str, FEW), "--out", str(out), "--quiet"]
+    assert main(args) == 2
+    assert "holds the output of `lato shards`" in capsys.readouterr().err
+    assert (out / "shards" / "shard-00000.parquet").read_bytes() == before
+    assert main(args + ["--force"]) == 0
+    assert not list((out / "shards").glob("*.parquet"))
+    assert json.loads((out / "manifest.json").read_text())["config"]["sample"] is None
+    assert main(["verify", str(out)]) == 0
+
+
+def test_path_like_and_long_uids_are_ids_not_paths(tmp_path):
+    manifest = tmp_path / "m.jsonl"
+    uids = ["a/b", "../x", "u" * 300]
+    manifest.write_text("".join(json.dumps({"path": str(p), "uid": u}) + "\n" for p, u in zip(FEW, uids)))
+    out = tmp_path / "out"
+    assert shards(out, inputs=[manifest]) == 0
+    assert sorted(r["asset_id"] for r in rows(out)) == sorted(uids)
+    assert not (tmp_path / "x").exists() and not list(tmp_path.rglob("x.json"))
+    assert all(len(p.name) <= 64 for p in (out / "_work").rglob("*"))
+
+
+def test_workers_minus_one_is_refused(tmp_path, capsys):
+    assert shards(tmp_path / "out", "--workers", "-1") == 2
+    assert "--workers must be >= 0" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("option,value", [("--edge-fraction", "1"), ("--edge-fraction", "nan"), ("--points", "0"),
+                                          ("--timeout", "inf"), ("--timeout", "0"), ("--max-memory-gb", "0"),
+                                          ("--seed", str(1 << 64)), ("--resolution", "100"), ("--max-bytes", "0")])
+def test_every_option_is_validated_before_any_work(tmp_path, capsys, option, value):
+    out = tmp_path / "out"
+    assert shards(out, option, value) == 2
+    assert option in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_a_corrupt_shard_is_a_named_error_not_a_segfault(tmp_path):
+    out = tmp_path / "out"
+    assert shards(out, inputs=FEW[:1]) == 0
+    asset = rows(out)[0]["asset_id"]
+    table = pq.read_table(out / "shards" / "shard-00000.parquet")
+    bad = table.to_pylist()
+    bad[0]["edges"] = (b"\xff\xff\xff\x7f" * 2) + bad[0]["edges"][8:]  # an edge index far past the vertex voxels
+    pq.write_table(__import__("pyarrow").Table.from_pylist(bad, schema=table.schema), out / "shards" / "shard-00000.parquet")
+    proc = subprocess.run([sys.executable, "-m", "pipeline.cli", "show", str(out), asset, "--npz", str(tmp_path / "a.npz")],
+                          cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2, (proc.returncode, proc.stderr[-500:])
+    assert "column 'edges' indexes vertex voxel" in proc.stderr
+
+
+def test_no_isolate_gives_the_same_outcome_as_isolated(tmp_path, monkeypatch):
+    import pipeline.run.normalize as normalize
+
+    def broken(path, max_bytes):
+        raise KeyError("accessors")
+
+    monkeypatch.setattr(normalize, "load_asset", broken)
+    results = []
+    for flag in ([], ["--no-isolate"]):
+        out = tmp_path / f"out{len(flag)}"
+        assert main(["normalize", str(FEW[0]), "--out", str(out), "--quiet", "--max-failed", "-1", *flag]) == 0
+        (rec,) = pq.read_table(out / "assets.parquet").to_pylist()
+        results.append((rec["status"], rec["reason"].split(" (at ")[0]))
+    assert results[0] == results[1] == ("failed", "internal error KeyError: 'accessors'")
+
+
+def test_a_changed_library_version_recomputes(tmp_path, monkeypatch):
+    from pipeline.run import workdir
+
+    out = tmp_path / "out"
+    assert shards(out) == 0
+    assert json.loads((out / "run.json").read_text())["summary"]["normalize tasks run"] == 3
+    assert shards(out) == 0
+    assert json.loads((out / "run.json").read_text())["summary"]["normalize tasks run"] == 0
+    versions = dict(workdir.library_versions(), numpy="0.0-other")
+    monkeypatch.setattr(workdir, "library_versions", lambda: versions)
+    assert shards(out) == 0
+    summary = json.loads((out / "run.json").read_text())["summary"]
+    assert summary["normalize tasks run"] == 3 and summary["sample tasks run"] == 3
+    assert main(["verify", str(out)]) == 0
+
+
+@pytest.mark.parametrize("name,text,needle", [
+    ("list.jsonl", '[{"path": "a.obj"}]\n', "line 1: expected a JSON object"),
+    ("null.jsonl", '{"path": "a.obj"}\nnull\n', "line 2: expected a JSON object"),
+    ("cols.jsonl", '{"path": "a.obj", "colour": "red"}\n', "line 1: unknown column(s) ['colour']"),
+    ("empty.jsonl", "\n", "no rows"),
+    ("bad.jsonl", '{"path": "a.obj"}\n{"path": \n', "line 2: not valid JSON"),
+    ("latin1.csv", "path\nch\xe9ri.obj\n", "not UTF-8"),
+    ("wide.csv", "path\na.obj,extra\n", "line 2: more fields"),
+    ("ctrl.jsonl", '{"path": "a.obj", "uid": "a\\u0000b"}\n', "line 1: uid"),
+])
+def test_bad_manifests_name_the_file_and_line(tmp_path, capsys, name, text, needle):
+    p = tmp_path / name
+    p.write_bytes(text.encode("latin-1") if name.startswith("latin1") else text.encode())
+    assert shards(tmp_path / "out", inputs=[p]) == 2
+    err = capsys.readouterr().err
+    assert str(p) in err and needle in err, err
