@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 OUT    ?= out/sample
 STAMP  := $(VENV)/.installed
 
-.PHONY: shards test test-slow test-all bench clean venv fuzz
+.PHONY: shards test test-slow test-all bench clean venv fuzz browser report
 
 venv: $(STAMP)
 
@@ -31,6 +31,17 @@ test-all: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python bench/bench_process.py
+
+## the curation report of the sample run ($(OUT)/report.html; `make shards` first)
+report: $(STAMP)
+	$(BIN)/lato report $(OUT) --out $(OUT)/report.html
+
+## headless Chromium + its driver for the report's browser test, from Debian's packages (no browser download)
+browser:
+	@if command -v chromium >/dev/null && command -v chromedriver >/dev/null; then echo "chromium: installed"; else \
+		SUDO=$$([ "$$(id -u)" = 0 ] || echo sudo); \
+		$$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq --no-install-recommends \
+			chromium chromium-driver; fi
 
 clean:
 	rm -rf out .pytest_cache
