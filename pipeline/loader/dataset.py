@@ -23,8 +23,8 @@ class StreamingMeshDataset(IterableDataset):
     manifest: path or URL of ``manifest.json`` (or of its folder); ``storage_options`` go to fsspec.
     seed, shuffle, block_row_groups, shuffle_window: the epoch order (``pipeline.loader.order``);
         ``shuffle=False`` gives manifest order.
-    rank, world_size: this process's share; default from ``torch.distributed`` when initialised,
-        else 0 and 1. drop_last: every rank gets the same count (the tail is dropped) when True;
+    rank, world_size: this process's share; default from ``torch.distributed`` when initialised
+        (build the dataset, or iterate it once, after ``init_process_group``), else 0 and 1. drop_last: every rank gets the same count (the tail is dropped) when True;
         when False (default) some ranks get one item fewer.
     batch_size: the DataLoader's batch size; each rank's items go to its DataLoader workers in
         chunks of this size (``MeshDataLoader`` sets it), so batches come out in the global order.
@@ -62,7 +62,10 @@ class StreamingMeshDataset(IterableDataset):
         self.seed, self.shuffle, self.drop_last = int(seed), bool(shuffle), bool(drop_last)
         self.block_row_groups, self.shuffle_window = int(block_row_groups), int(shuffle_window)
         self.batch_size = int(batch_size)
+        if (rank is None) != (world_size is None) or (rank is not None and not 0 <= rank < world_size):
+            raise ValueError(f"give both rank and world_size (0 <= rank < world_size), got {rank}, {world_size}")
         self._rank, self._world = rank, world_size
+        self._resolve_world()
         self.verify, self.on_error = verify, on_error
         self.storage_options = dict(storage_options or {})
         self._reader = ShardReader(self.manifest, self.storage_options, verify)
@@ -77,17 +80,21 @@ class StreamingMeshDataset(IterableDataset):
 
     # ----------------------------------------------------------------- rank and worker
 
+    def _resolve_world(self) -> None:
+        """Take rank and world size from torch.distributed once it is initialised (in the main
+        process: DataLoader workers do not see the process group, they inherit the values)."""
+        if self._rank is None and get_worker_info() is None and _dist_ready():
+            self._rank, self._world = torch.distributed.get_rank(), torch.distributed.get_world_size()
+
     @property
     def rank(self) -> int:
-        if self._rank is not None:
-            return int(self._rank)
-        return torch.distributed.get_rank() if _dist_ready() else 0
+        self._resolve_world()
+        return 0 if self._rank is None else int(self._rank)
 
     @property
     def world_size(self) -> int:
-        if self._world is not None:
-            return int(self._world)
-        return torch.distributed.get_world_size() if _dist_ready() else 1
+        self._resolve_world()
+        return 1 if self._world is None else int(self._world)
 
     # ----------------------------------------------------------------- state
 
