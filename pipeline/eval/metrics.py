@@ -38,7 +38,8 @@ from scipy.spatial import cKDTree
 
 from pipeline.geometry.mesh import face_areas_normals, face_keys
 
-__all__ = ["sample_for_metrics", "point_metrics", "mesh_distance_metrics", "face_recall_precision"]
+__all__ = ["sample_for_metrics", "point_metrics", "mesh_distance_metrics", "face_recall_precision",
+           "vertex_edge_metrics"]
 
 
 # --------------------------------------------------------------------------
@@ -193,3 +194,43 @@ def face_recall_precision(pred_faces: np.ndarray, gt_faces: np.ndarray) -> dict[
         "n_gt_found": found,
         "n_pred_correct": correct,
     }
+
+
+# --------------------------------------------------------------------------
+# Vertex and edge sets (a decoder's voxels against the labels)
+# --------------------------------------------------------------------------
+
+def _prf(pred_keys: np.ndarray, gt_keys: np.ndarray, name: str) -> dict[str, float]:
+    """Precision, recall and F1 of two sets of int64 keys (duplicates count once; 0/0 is 1.0)."""
+    p, g = np.unique(pred_keys), np.unique(gt_keys)
+    hit = int(np.isin(p, g, assume_unique=True).sum())
+    precision, recall = _ratio(hit, len(p)), _ratio(hit, len(g))
+    f1 = 2 * precision * recall / (precision + recall) if precision + recall > 0 else 0.0
+    return {f"{name}_precision": precision, f"{name}_recall": recall, f"{name}_f1": f1}
+
+
+def vertex_edge_metrics(pred_voxels: np.ndarray, pred_edges: np.ndarray, gt_voxels: np.ndarray,
+                        gt_edges: np.ndarray) -> dict[str, float]:
+    """Precision / recall / F1 of predicted vertex voxels and edges against the labels, on one grid.
+
+    pred_voxels: (n1, 3) int voxel coordinates, pred_edges: (E1, 2) int rows of pred_voxels;
+    gt_voxels: (n2, 3) int, gt_edges: (E2, 2) int rows of gt_voxels; coordinates in [0, 2**21).
+    A vertex is right when its voxel is a label voxel; an edge when both end voxels are (as an
+    unordered pair) a label edge. Returns vertex_/edge_ precision, recall, f1 (floats).
+    """
+    pv, gv = (np.asarray(v, dtype=np.int64).reshape(-1, 3) for v in (pred_voxels, gt_voxels))
+    kp = (pv[:, 0] << 42) | (pv[:, 1] << 21) | pv[:, 2]
+    kg = (gv[:, 0] << 42) | (gv[:, 1] << 21) | gv[:, 2]
+    out = _prf(kp, kg, "vertex")
+    # an edge is the unordered pair of its end voxels' ranks among all voxels of both sets
+    _, rank = np.unique(np.concatenate([kp, kg]), return_inverse=True)
+    rp, rg = rank[: len(kp)], rank[len(kp):]
+    n = int(rank.max()) + 1 if len(rank) else 1
+
+    def edge_keys(edges, r):
+        e = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+        a, b = r[e[:, 0]], r[e[:, 1]]
+        return np.minimum(a, b) * n + np.maximum(a, b)
+
+    out.update(_prf(edge_keys(pred_edges, rp), edge_keys(gt_edges, rg), "edge"))
+    return out
