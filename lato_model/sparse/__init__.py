@@ -6,7 +6,7 @@
 - :class:`SparseTransformerBlock`, :class:`SparseTransformerCrossBlock`, :class:`AbsolutePositionEmbedder`.
 """
 
-from lato_model.sparse.attention import (Groups, SparseCrossAttention, SparseSelfAttention, batch_groups,
+from lato_model.sparse.attention import (Groups, SparseCrossAttention, SparseSelfAttention, batch_groups, bucketed_self_attention, make_buckets, window_buckets,
                                          grouped_attention, make_groups, window_groups)
 from lato_model.sparse.conv import OFFSETS_3, SparseConv3d, SparseLinear, neighbour_map
 from lato_model.sparse.tensor import SparseTensor, linear_keys, lookup_rows, segment_mean

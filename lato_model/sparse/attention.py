@@ -64,6 +64,65 @@ def window_groups(x: SparseTensor, window: int, shift: int = 0) -> Groups:
     return x.cached(("window", int(window), int(shift)), build)
 
 
+def make_buckets(group: torch.Tensor, max_ratio: float = 2.0) -> list[torch.Tensor]:
+    """Groups of rows, padded in buckets of similar size: a list of (G_b, M_b) int64 row indices,
+    -1 where empty. Groups are sorted by size and a bucket holds groups no smaller than its largest
+    / ``max_ratio``, so padding wastes little when window occupancies differ a lot."""
+    n = group.shape[0]
+    if n == 0:
+        return []
+    _, dense = torch.unique(group, return_inverse=True)
+    order = torch.argsort(dense, stable=True)
+    counts = torch.bincount(dense)
+    starts = torch.cat([counts.new_zeros(1), counts.cumsum(0)[:-1]])
+    by_size = torch.argsort(counts, descending=True, stable=True).tolist()
+    cnt = counts.tolist()
+    buckets, i = [], 0
+    while i < len(by_size):
+        top = cnt[by_size[i]]
+        j = i
+        while j < len(by_size) and cnt[by_size[j]] * max_ratio >= top:
+            j += 1
+        gs = torch.tensor(by_size[i:j], device=group.device)
+        pos = torch.arange(top, device=group.device)
+        valid = pos[None, :] < counts[gs][:, None]
+        src = (starts[gs][:, None] + pos[None, :]).clamp(max=n - 1)
+        buckets.append(torch.where(valid, order[src], torch.full_like(src, -1)))
+        i = j
+    return buckets
+
+
+def window_buckets(x: SparseTensor, window: int, shift: int = 0) -> list[torch.Tensor]:
+    """:func:`make_buckets` of the windows of :func:`window_groups` (cached)."""
+    def build():
+        c = x.coords.long()
+        w = (c[:, 1:] + shift) // window
+        nw = (x.resolution + shift) // window + 1
+        return make_buckets(((c[:, 0] * nw + w[:, 0]) * nw + w[:, 1]) * nw + w[:, 2])
+    return x.cached(("window_buckets", int(window), int(shift)), build)
+
+
+def bucketed_self_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
+                            buckets: list[torch.Tensor]) -> torch.Tensor:
+    """Self-attention within groups given as :func:`make_buckets` buckets. q, k, v: (N, H, D) -> (N, H, D)."""
+    parts, rows_out = [], []
+    for idx in buckets:
+        mask = idx >= 0
+        rows = idx.clamp(min=0)
+        qp, kp, vp = (t[rows].transpose(1, 2) for t in (q, k, v))  # (G, H, M, D)
+        full = bool(mask.all())
+        res = F.scaled_dot_product_attention(qp, kp, vp, attn_mask=None if full else mask[:, None, None, :])
+        res = res.transpose(1, 2)  # (G, M, H, D)
+        parts.append(res[mask] if not full else res.reshape(-1, *res.shape[2:]))
+        rows_out.append(idx[mask])
+    if not parts:
+        return torch.zeros_like(q)
+    inverse = torch.empty(len(q), dtype=torch.long, device=q.device)
+    order = torch.cat(rows_out)
+    inverse[order] = torch.arange(len(order), device=q.device)
+    return torch.cat(parts)[inverse]
+
+
 def batch_groups(x: SparseTensor) -> Groups:
     """One group per batch item (empty items keep an empty, fully masked group)."""
     return x.cached("batch_groups", lambda: make_groups(x.batch, max(x.batch_size, 1)))
@@ -110,8 +169,11 @@ class SparseSelfAttention(nn.Module):
     def forward(self, x: SparseTensor) -> SparseTensor:
         n, c = x.feats.shape
         q, k, v = self.qkv(x.feats).view(n, 3, self.heads, c // self.heads).unbind(1)
-        groups = batch_groups(x) if self.window is None else window_groups(x, self.window, self.shift)
-        out = grouped_attention(self.q_norm(q), self.k_norm(k), v, groups)
+        q, k = self.q_norm(q), self.k_norm(k)
+        if self.window is None:
+            out = grouped_attention(q, k, v, batch_groups(x))
+        else:
+            out = bucketed_self_attention(q, k, v, window_buckets(x, self.window, self.shift))
         return x.replace(self.proj(out.reshape(n, c)))
 
 

@@ -1,0 +1,1 @@
+"""Models composed from ``lato_model.sparse``: the T-Voxel VAE (``vae``) and the flows."""
