@@ -1,1 +1,3 @@
-"""Evaluation: the mesh metrics (one definition each) and the labels-only oracle."""
+"""Evaluation: the mesh metrics (one definition each, ``metrics``) and the labels-only oracle (``oracle``)."""
+
+__all__ = ["metrics", "oracle"]

@@ -21,6 +21,8 @@ from pipeline.errors import AssetStatus
 from pipeline.eval.metrics import face_recall_precision, mesh_distance_metrics
 from pipeline.geometry.reconstruct import mesh_from_labels
 
+__all__ = ["METRIC_KEYS", "oracle_row", "run_oracle", "format_table"]
+
 METRIC_KEYS = ("face_recall", "face_precision", "collision_rate", "cd_l1", "cd_l2", "hd", "nc")
 
 

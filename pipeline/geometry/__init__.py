@@ -1,1 +1,5 @@
-"""Pure computation on mesh arrays: cleaning, VDF sampling, labels, reconstruction (numpy/numba/scipy)."""
+"""Pure computation on mesh arrays: per-face quantities, cleaning, VDF sampling, labels, reconstruction
+(numpy/numba/scipy only). Modules: ``mesh`` (areas, normals, corner order, unique edges), ``clean``,
+``vdf``, ``labels``, ``reconstruct``, ``arrays``."""
+
+__all__ = ["arrays", "clean", "labels", "mesh", "reconstruct", "vdf"]

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+__all__ = ["sorted_unique"]
+
 
 def sorted_unique(x: np.ndarray) -> np.ndarray:
     """Sorted distinct values of a 1-D array: (K,) -> (K',), same dtype.

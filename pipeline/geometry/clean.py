@@ -18,6 +18,8 @@ import numpy as np
 from pipeline.errors import AssetError
 from pipeline.geometry.mesh import face_areas
 
+__all__ = ["ZERO_AREA_RELATIVE", "CleanMesh", "clean_and_normalize", "geometry_hash"]
+
 # a face is zero-area when its area is below this fraction of (max extent)^2
 ZERO_AREA_RELATIVE = 1e-12
 

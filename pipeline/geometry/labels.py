@@ -26,6 +26,12 @@ import numpy as np
 from pipeline.geometry.arrays import sorted_unique  # noqa: F401  (re-exported: part of this module's API)
 from pipeline.geometry.mesh import csr_edges_unique
 
+__all__ = [
+    "DEFAULT_BASE_RESOLUTION", "DEFAULT_LEVELS", "quantize", "voxel_centers", "linear_keys", "keys_to_coords", "VertexOctree",
+    "vertex_octree", "octree_parents", "octree_child_masks", "MergedTopology", "merged_topology", "tri_box_overlap",
+    "default_point_dilation", "active_voxels", "segment_voxels", "edge_voxels",
+]
+
 DEFAULT_BASE_RESOLUTION = 128
 DEFAULT_LEVELS = 3
 
@@ -202,7 +208,7 @@ def vertex_octree(vertices: np.ndarray, base_resolution: int = DEFAULT_BASE_RESO
 _KEY_RES = 1 << 21  # any res above every coordinate gives lexicographic keys
 
 
-def octree_parents(vertex_voxels: list) -> list:
+def octree_parents(vertex_voxels: list[np.ndarray]) -> list[np.ndarray]:
     """Parent rows: element l-1 (for level l = 1..L) is (n_l,) int32, the row in level l-1 of q >> 1."""
     parents = []
     for lvl in range(1, len(vertex_voxels)):
@@ -215,7 +221,7 @@ def octree_parents(vertex_voxels: list) -> list:
     return parents
 
 
-def octree_child_masks(vertex_voxels: list, parents: list | None = None) -> list:
+def octree_child_masks(vertex_voxels: list[np.ndarray], parents: list[np.ndarray] | None = None) -> list[np.ndarray]:
     """Child occupancy: element l-1 (for level l = 1..L) is (n_{l-1},) uint8, bit
     ``(x&1)<<2 | (y&1)<<1 | (z&1)`` set for each occupied child at level l."""
     if parents is None:
@@ -532,8 +538,10 @@ def default_point_dilation(resolution: int) -> float:
     return 1.0 / (4 * resolution - 1)
 
 
-def active_voxels(vertices, faces, points=None, resolution: int = DEFAULT_BASE_RESOLUTION, point_dilation=None) -> np.ndarray:
-    """(A, 3) int32 active voxels of the res^3 grid, unique and lexicographic. Union of:
+def active_voxels(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray | None = None,
+                  resolution: int = DEFAULT_BASE_RESOLUTION, point_dilation: float | None = None) -> np.ndarray:
+    """(A, 3) int32 active voxels of the res^3 grid, unique and lexicographic, of vertices (N, 3) float32,
+    faces (M, 3) int and sample points (K, 3) float32. Union of:
 
     (a) voxels whose closed box a face meets (exact SAT over each face's bbox columns),
     (b) each (K, 3) point's voxel; with dilation d also the voxels of the 27 points p + d*{-1,0,1}^3
@@ -631,7 +639,7 @@ def _mark_keys(keys, res, grid):
         grid[xy // res, xy % res, z] = True
 
 
-def segment_voxels(vertices, edges, resolution: int, dense_limit: int = 1 << 21) -> np.ndarray:
+def segment_voxels(vertices: np.ndarray, edges: np.ndarray, resolution: int, dense_limit: int = 1 << 21) -> np.ndarray:
     """(n, 3) int32 unique lexicographic voxels traversed by the (E, 2) edge segments at one resolution.
 
     Dense bool grid when res^3 <= ``dense_limit``, else sort-based unique of int64 keys.
@@ -649,7 +657,8 @@ def segment_voxels(vertices, edges, resolution: int, dense_limit: int = 1 << 21)
     return keys_to_coords(sorted_unique(keys), res)
 
 
-def edge_voxels(vertices, edges, base_resolution: int = DEFAULT_BASE_RESOLUTION, levels: int = DEFAULT_LEVELS) -> list:
+def edge_voxels(vertices: np.ndarray, edges: np.ndarray, base_resolution: int = DEFAULT_BASE_RESOLUTION,
+                levels: int = DEFAULT_LEVELS) -> list[np.ndarray]:
     """List of L+1 (n_l, 3) int32 arrays: voxels each edge segment passes through at res R * 2^l
     (3D DDA per level, floor convention, segment ends clipped into the grid)."""
     return [segment_voxels(vertices, edges, base_resolution << lvl) for lvl in range(levels + 1)]

@@ -21,6 +21,8 @@ from pipeline.geometry.arrays import sorted_unique
 from pipeline.geometry.labels import voxel_centers  # noqa: F401  (the project's one vertex anchor)
 from pipeline.geometry.mesh import face_keys
 
+__all__ = ["triangles_from_edges", "orient_like", "mesh_from_labels", "voxel_centers"]
+
 
 def _clean_edges(edges: np.ndarray, n_vertices: int) -> np.ndarray:
     """(E, 2) int -> (E',) int64 sorted unique keys u * n + v of undirected edges, u < v, no self-loops."""

@@ -44,6 +44,12 @@ import numpy as np
 from pipeline.geometry.arrays import sorted_unique
 from pipeline.geometry.mesh import edges_unique, face_areas, face_areas_normals, face_cross_at, sorted_corners, sorted_corners_at
 
+__all__ = [
+    "DEFAULT_N_POINTS", "N_FEATURES", "sample_rng", "RawDraw", "draw_raw", "SurfaceSamples", "encode_draw", "sample_surface",
+    "decode_points", "decode_edge_points", "vdf_features", "VDFFields", "vdf_fields", "EdgeTriplets", "edge_triplets",
+    "edge_vdf_features", "sample_features", "decode_points_at", "sample_features_at",
+]
+
 DEFAULT_N_POINTS = 819_200
 BARY_BITS = 20
 BARY_BYTES = 5
@@ -113,7 +119,8 @@ def _multinomial(rng: np.random.Generator, n: int, weights: np.ndarray, what: st
     return rng.multinomial(n, weights / total)
 
 
-def draw_raw(vertices, faces, n_points=DEFAULT_N_POINTS, asset_id="", seed=0, edge_fraction=0.0) -> RawDraw:
+def draw_raw(vertices: np.ndarray, faces: np.ndarray, n_points: int = DEFAULT_N_POINTS, asset_id: str = "", seed: int = 0,
+             edge_fraction: float = 0.0) -> RawDraw:
     """The unquantized RNG draws behind ``sample_surface`` (same arguments, same stream)."""
     v, f = _as_vertices(vertices), _as_faces(faces)
     n_surf, n_edge = _split_points(int(n_points), float(edge_fraction))
@@ -240,8 +247,13 @@ def encode_draw(raw: RawDraw) -> SurfaceSamples:
     )
 
 
-def sample_surface(vertices, faces, n_points=DEFAULT_N_POINTS, asset_id="", seed=0, edge_fraction=0.0) -> SurfaceSamples:
-    """Area-uniform (plus optional edge-length-uniform) deterministic samples, already quantized."""
+def sample_surface(vertices: np.ndarray, faces: np.ndarray, n_points: int = DEFAULT_N_POINTS, asset_id: str = "",
+                   seed: int = 0, edge_fraction: float = 0.0) -> SurfaceSamples:
+    """Area-uniform (plus optional edge-length-uniform) deterministic samples, already quantized.
+
+    vertices (N, 3) float32 in [-0.5, 0.5]^3, faces (M, 3) int; K = ``n_points`` of which
+    round(edge_fraction * K) on edges. The stream is fixed by (asset_id, seed): see the module docstring.
+    """
     return encode_draw(draw_raw(vertices, faces, n_points, asset_id, seed, edge_fraction))
 
 
@@ -274,7 +286,7 @@ def _decode_surface(vertices, faces, counts, blob, out_points, out_face):
             p += 1
 
 
-def decode_points(vertices, faces, samples: SurfaceSamples) -> tuple[np.ndarray, np.ndarray]:
+def decode_points(vertices: np.ndarray, faces: np.ndarray, samples: SurfaceSamples) -> tuple[np.ndarray, np.ndarray]:
     """Surface points (K_s, 3) float32 and their face ids (K_s,) int32 (int64 if M >= 2^31)."""
     v, f = _as_vertices(vertices), _as_faces(faces)
     if samples.counts.shape[0] != f.shape[0]:
@@ -305,7 +317,8 @@ def _decode_edges(vertices, edges, counts, blob, out_points, out_edge):
             p += 1
 
 
-def decode_edge_points(vertices, faces, samples: SurfaceSamples, edges=None) -> tuple[np.ndarray, np.ndarray]:
+def decode_edge_points(vertices: np.ndarray, faces: np.ndarray, samples: SurfaceSamples,
+                       edges: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Edge points (K_e, 3) float32 and their ids (K_e,) into ``edges_unique(faces)`` (pass it to reuse)."""
     v = _as_vertices(vertices)
     k = samples.n_edge
@@ -360,8 +373,10 @@ def _gather_features_sorted(vertices, points, face_index, faces, out):
         out[p, 14] = vertices[c2, 2] - pz
 
 
-def vdf_features(vertices, faces, points, face_index, out=None) -> np.ndarray:
-    """(K, 15) float32 ``[p, n, d0, d1, d2]`` for surface points (any order of ``face_index``).
+def vdf_features(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, face_index: np.ndarray,
+                 out: np.ndarray | None = None) -> np.ndarray:
+    """(K, 15) float32 ``[p, n, d0, d1, d2]`` for surface points (K, 3) float32 on faces ``face_index``
+    (K,) int (any order).
 
     One fused pass; the per-face normal and corner order are computed once per run of equal face
     ids (O(M) for face-grouped points as produced by ``decode_points``). ``out`` may be a
@@ -398,7 +413,7 @@ class VDFFields:
         return self.features[:, 6:15].reshape(-1, 3, 3)
 
 
-def vdf_fields(vertices, faces, points, face_index) -> VDFFields:
+def vdf_fields(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, face_index: np.ndarray) -> VDFFields:
     """``vdf_features`` wrapped as named (K, 3) / (K, 3) / (K, 3, 3) float32 views."""
     return VDFFields(vdf_features(vertices, faces, points, face_index))
 
@@ -441,7 +456,7 @@ class EdgeTriplets:
     normals: np.ndarray
 
 
-def edge_triplets(vertices, faces, edges, edge_ids) -> EdgeTriplets:
+def edge_triplets(vertices: np.ndarray, faces: np.ndarray, edges: np.ndarray, edge_ids: np.ndarray) -> EdgeTriplets:
     """Triplet and normal of each edge in ``edge_ids`` (n,) (repeats allowed; work is per distinct edge).
 
     One incident positive-area face: virtual vertex = its opposite vertex, normal = its normal.
@@ -481,7 +496,8 @@ def edge_triplets(vertices, faces, edges, edge_ids) -> EdgeTriplets:
     return EdgeTriplets(np.ascontiguousarray(tri[back]), nrm[back])
 
 
-def edge_vdf_features(vertices, faces, points, edge_index, edges=None) -> np.ndarray:
+def edge_vdf_features(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, edge_index: np.ndarray,
+                      edges: np.ndarray | None = None) -> np.ndarray:
     """(K_e, 15) float32 ``[p, n, d0, d1, d2]`` for edge points, ``d_k = triplet_k - p`` (float32)."""
     edges = edges_unique(faces) if edges is None else np.ascontiguousarray(edges, dtype=np.int64)
     pts = np.ascontiguousarray(points, dtype=np.float32).reshape(-1, 3)
@@ -495,7 +511,7 @@ def edge_vdf_features(vertices, faces, points, edge_index, edges=None) -> np.nda
     return out
 
 
-def sample_features(vertices, faces, samples: SurfaceSamples) -> tuple[np.ndarray, np.ndarray]:
+def sample_features(vertices: np.ndarray, faces: np.ndarray, samples: SurfaceSamples) -> tuple[np.ndarray, np.ndarray]:
     """All decoded points (K, 3) float32 and features (K, 15) float32: surface points, then edge points."""
     pts, fidx = decode_points(vertices, faces, samples)
     k_s, k_e = samples.n_surface, samples.n_edge
