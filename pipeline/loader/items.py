@@ -101,7 +101,18 @@ def uniform_subset(n: int, k: int, rng: np.random.Generator) -> np.ndarray:
         extra = k - have
         draws = rng.integers(0, n, size=extra + extra * k // n + 64)
         have = _first_distinct(draws, mark, k, have)
-    return np.flatnonzero(mark).astype(np.int64)
+    return _marked(mark, k)
+
+
+@numba.njit(cache=True, nogil=True)
+def _marked(mark, k):
+    out = np.empty(k, np.int64)
+    c = 0
+    for i in range(mark.shape[0]):
+        if mark[i]:
+            out[c] = i
+            c += 1
+    return out
 
 
 def _transform(vertices: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, float, np.ndarray]:

@@ -20,7 +20,8 @@ def sample_pairs(coords: np.ndarray, edges: np.ndarray, n_knn: int, n_random: in
 
     coords: (n, 3) int vertex voxel coordinates (distinct); edges: (E, 2) int (i < j, unique).
     Per vertex: ``n_knn`` pairs drawn at random from its ``2 * n_knn`` nearest other vertices
-    (Euclidean on the voxel grid; edges among them skipped), and ``n_random`` vertices drawn
+    (Euclidean on the voxel grid, among the ``8 * n_knn`` vertices around it in Z-order: an
+    approximate kNN, O(n); edges among them skipped), and ``n_random`` vertices drawn
     uniformly (self and edges skipped, so a vertex may get fewer). Returns pairs (P, 2) int64
     with i < j, unique and sorted, and labels (P,) float32, 1 for edges. Every edge is included.
     """
@@ -46,18 +47,72 @@ def sample_pairs(coords: np.ndarray, edges: np.ndarray, n_knn: int, n_random: in
 
 
 def _knn_keys(coords: np.ndarray, ekeys: np.ndarray, n_knn: int, rng: np.random.Generator) -> np.ndarray:
-    from scipy.spatial import cKDTree
-
     n = len(coords)
     pool = min(2 * n_knn, n - 1)
-    pts = np.asarray(coords, dtype=np.float64)
-    _, nbr = cKDTree(pts).query(pts, k=pool + 1)
-    nbr = nbr[:, 1:].astype(np.int64)  # column 0 is the vertex itself (coordinates are distinct)
+    q = np.ascontiguousarray(coords, dtype=np.int64)
+    order = np.argsort(_morton(q), kind="stable")
+    nbr = _window_nearest(q, order, pool, 2 * pool)
     src = np.broadcast_to(np.arange(n, dtype=np.int64)[:, None], nbr.shape)
     keys = _keys(src, nbr, n)
     is_edge = _member(keys, ekeys)
     score = rng.random(keys.shape)
     return _pick(keys, score, is_edge, n_knn)
+
+
+@numba.njit(cache=True, nogil=True)
+def _spread(x):
+    """The low 21 bits of x spread to every third bit."""
+    x &= 0x1FFFFF
+    x = (x | (x << 32)) & 0x1F00000000FFFF
+    x = (x | (x << 16)) & 0x1F0000FF0000FF
+    x = (x | (x << 8)) & 0x100F00F00F00F00F
+    x = (x | (x << 4)) & 0x10C30C30C30C30C3
+    x = (x | (x << 2)) & 0x1249249249249249
+    return x
+
+
+@numba.njit(cache=True, nogil=True)
+def _morton(q):
+    """(n,) int64 Z-order codes of (n, 3) non-negative int coordinates (< 2^21)."""
+    out = np.empty(q.shape[0], np.int64)
+    for i in range(q.shape[0]):
+        out[i] = (_spread(q[i, 0]) << 2) | (_spread(q[i, 1]) << 1) | _spread(q[i, 2])
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _window_nearest(q, order, pool, window):
+    """Per vertex, the ``pool`` nearest (squared Euclidean) among the ``window`` vertices before
+    and after it in Z-order: an approximate kNN in O(n * window). (n, pool) int64 (vertex ids)."""
+    n = q.shape[0]
+    out = np.empty((n, pool), np.int64)
+    best = np.empty(pool, np.int64)
+    dist = np.empty(pool, np.int64)
+    for t in range(n):
+        i = order[t]
+        c = 0
+        for u in range(max(0, t - window), min(n, t + window + 1)):
+            if u == t:
+                continue
+            j = order[u]
+            dx, dy, dz = q[i, 0] - q[j, 0], q[i, 1] - q[j, 1], q[i, 2] - q[j, 2]
+            d = dx * dx + dy * dy + dz * dz
+            if c < pool:
+                s = c
+                c += 1
+            elif d < dist[pool - 1]:
+                s = pool - 1
+            else:
+                continue
+            while s > 0 and dist[s - 1] > d:
+                dist[s] = dist[s - 1]
+                best[s] = best[s - 1]
+                s -= 1
+            dist[s] = d
+            best[s] = j
+        for s in range(pool):
+            out[i, s] = best[s] if s < c else best[0]
+    return out
 
 
 @numba.njit(cache=True, nogil=True)

@@ -159,11 +159,21 @@ def table_rows(table: pa.Table) -> list[dict]:
     values (list cells as lists of buffers)."""
     cols = {}
     for name in table.column_names:
-        arr = table.column(name).combine_chunks()
+        col = table.column(name)
+        arr = col.chunk(0) if col.num_chunks == 1 else col.combine_chunks()
         if pa.types.is_binary(arr.type):
-            cols[name] = [None if not arr[i].is_valid else arr[i].as_buffer() for i in range(len(arr))]
+            cols[name] = _binary_cells(arr)
         elif pa.types.is_list(arr.type) and pa.types.is_binary(arr.type.value_type):
             cols[name] = [None if not arr[i].is_valid else [b.as_buffer() for b in arr[i].values] for i in range(len(arr))]
         else:
             cols[name] = arr.to_pylist()
     return [{k: v[i] for k, v in cols.items()} for i in range(table.num_rows)]
+
+
+def _binary_cells(arr: pa.BinaryArray) -> list:
+    """Zero-copy ``pa.Buffer`` slices of a binary array's values (None for nulls)."""
+    _, offsets, data = arr.buffers()
+    off = np.frombuffer(offsets, np.int32)[arr.offset:arr.offset + len(arr) + 1].tolist()
+    valid = arr.is_valid().to_numpy(zero_copy_only=False) if arr.null_count else None
+    return [None if valid is not None and not valid[i] else data.slice(off[i], off[i + 1] - off[i])
+            for i in range(len(arr))]
