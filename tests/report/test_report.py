@@ -6,6 +6,7 @@ CI sets LATO_REQUIRE_BROWSER=1 (``.ci/run``) so that a missing Chromium fails in
 """
 
 import base64
+import html
 import os
 import re
 import shutil
@@ -84,12 +85,15 @@ def test_report_is_one_self_contained_page(run, tmp_path):
     assert not re.search(r'(src|href)="(?!data:|#)', doc), "every src/href is a data URI or an anchor"
     assert "http://" not in doc.split("<main>")[0] and "<script" not in doc
     for text in ("Status and failure reasons", "Geometry and cost", "Topology", "Fidelity", "Slowest and largest",
-                 "Gallery", "config_hash".replace("_", " "), "numpy"):
+                 "Gallery", "config hash", "numpy"):
         assert text in doc
-    # the bundled corpus's three broken files, each reason with its example asset
+    # the bundled corpus's three broken files fail in three different ways: each reason is its own
+    # group, shown with its example asset
     assets = pq.read_table(run / "assets.parquet").to_pylist()
-    for r in (r for r in assets if r["status"] == "failed"):
-        assert r["asset_id"] in doc and re.sub(r"\d", "", r["reason"])[:12] in re.sub(r"\d", "", doc)
+    failed = [r for r in assets if r["status"] == "failed"]
+    assert len(failed) == 3
+    for r in failed:
+        assert f"{html.escape(r['reason'])}<br><code>{r['asset_id']}</code>" in doc
     n_ok = sum(r["status"] == "ok" for r in assets)
     n_wt = sum(bool(r["is_watertight"]) for r in assets if r["status"] == "ok")
     assert f"<b>{n_ok - n_wt:,} of {n_ok:,}</b>" in doc
