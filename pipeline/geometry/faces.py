@@ -1,0 +1,286 @@
+"""The face rule: which 3-cycles of a label edge graph become faces (one place for the oracle, the
+shard-time fidelity figures, ``lato reconstruct`` and ``lato generate``).
+
+Rules (``FACE_RULES``):
+
+* ``"cycles"`` — every 3-cycle of the edge graph is a face (the paper's assumption; its figures use
+  this). A clique of four vertices (K4) then yields four triangles, one of which is usually not a
+  face: the cap over a vertex of degree three (a fan of three faces or a spike), or a triangle that
+  covers a vertex lying flat inside it.
+* ``"caps"`` (default) — raw 3-cycles minus the caps of K4 cliques. A candidate triangle abc is a
+  cap when (1) each of its three edges lies in at least three candidate triangles (so abc is not
+  needed to close any edge: a real face of a two-manifold has an edge with at most two), and (2) a
+  fourth vertex v is adjacent to a, b and c (so vab, vbc, vca are candidates too) and either v has
+  degree three in the edge graph, or v lies within ``flatness`` times the triangle's size of abc's
+  plane and projects inside abc. Caps are dropped one by one (degree-three apexes first, then flat
+  covers, each group in triangle order) while condition (1) still holds, so two caps never strip
+  an edge of its last faces. Deterministic, O(T * d) for T triangles and vertex degree d.
+
+Measured on the bundled and the shared corpus (``bench/bench_faces.py``; README, Figures): ``caps``
+keeps recall within 0.0001 of raw 3-cycles at p10 and raises precision p10 from 0.94 to 0.9999
+(bundled) and from 0.935 to 0.976 (shared). What it cannot fix: 3-cycles made by vertex collisions
+(scene-scale assets at 1024^3: a triangle of one or two finest voxels whose edges all exist) and a
+triangular hole (three boundary edges), which the labels cannot tell from a face.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numba
+import numpy as np
+
+from pipeline.geometry.arrays import sorted_unique
+from pipeline.geometry.labels import voxel_centers
+
+__all__ = ["FACE_RULES", "DEFAULT_FACE_RULE", "DEFAULT_FLATNESS", "FaceSet", "check_rule", "face_set",
+           "faces_from_edges", "mesh_from_labels"]
+
+FACE_RULES = ("cycles", "caps")
+DEFAULT_FACE_RULE = "caps"
+DEFAULT_FLATNESS = 0.3  # apex height allowed over abc, as a fraction of sqrt(area(abc))
+
+
+def check_rule(rule: str) -> str:
+    """``rule`` if it names a face rule, else ValueError naming the choices."""
+    if rule not in FACE_RULES:
+        raise ValueError(f"unknown face rule {rule!r}; choose one of {', '.join(FACE_RULES)}")
+    return rule
+
+
+@numba.njit(cache=True)
+def _graph(u, v, n):
+    """Undirected edges (sorted unique u < v pairs) -> upper CSR (indptr, column = v) and symmetric
+    CSR (indptr, sorted neighbour lists)."""
+    up = np.zeros(n + 1, dtype=np.int64)
+    deg = np.zeros(n + 1, dtype=np.int64)
+    for e in range(u.shape[0]):
+        up[u[e] + 1] += 1
+        deg[u[e] + 1] += 1
+        deg[v[e] + 1] += 1
+    for i in range(n):
+        up[i + 1] += up[i]
+        deg[i + 1] += deg[i]
+    fill = deg[:-1].copy()
+    nbr = np.empty(2 * u.shape[0], dtype=np.int64)
+    for e in range(u.shape[0]):  # u ascending, then v ascending: neighbour lists come out sorted
+        nbr[fill[v[e]]] = u[e]
+        fill[v[e]] += 1
+    for e in range(u.shape[0]):
+        nbr[fill[u[e]]] = v[e]
+        fill[u[e]] += 1
+    return up, deg, nbr
+
+
+@numba.njit(cache=True)
+def _common_above(up, col, u, v, out, pos):
+    """Write (u, v, w) for every w > v adjacent to both u and v (u < v); return the new pos (only
+    count when ``out`` is empty). Walks the shorter list, binary-searches the longer."""
+    a0, a1, b0, b1 = up[u], up[u + 1], up[v], up[v + 1]
+    lo = a0  # skip u's neighbours <= v
+    hi = a1
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if col[mid] <= v:
+            lo = mid + 1
+        else:
+            hi = mid
+    a0 = lo
+    if a1 - a0 > b1 - b0:
+        a0, a1, b0, b1 = b0, b1, a0, a1
+    for i in range(a0, a1):
+        w = col[i]
+        lo, hi = b0, b1
+        while lo < hi:
+            mid = (lo + hi) // 2
+            if col[mid] < w:
+                lo = mid + 1
+            else:
+                hi = mid
+        if lo < b1 and col[lo] == w:
+            if out.shape[0] > 0:
+                out[pos, 0], out[pos, 1], out[pos, 2] = u, v, w
+            pos += 1
+    return pos
+
+
+@numba.njit(cache=True)
+def _cycles(up, col, out):
+    """Every 3-cycle u < v < w of the graph in upper CSR form, in lexicographic order."""
+    pos = 0
+    for u in range(up.shape[0] - 1):
+        for e in range(up[u], up[u + 1]):
+            pos = _common_above(up, col, u, col[e], out, pos)
+    return pos
+
+
+def _three_cycles(up: np.ndarray, col: np.ndarray) -> np.ndarray:
+    """(T, 3) int64 3-cycles, rows i < j < k, lexicographic (same as ``reconstruct.triangles_from_edges``)."""
+    count = _cycles(up, col, np.zeros((0, 3), dtype=np.int64))
+    out = np.empty((count, 3), dtype=np.int64)
+    _cycles(up, col, out)
+    return out
+
+
+@numba.njit(cache=True)
+def _slots(tri, up, col):
+    """(T, 3) index of each side (ab, bc, ac) of each sorted triangle among the edges, and the number
+    of triangles on each edge (E,)."""
+    slots = np.empty((tri.shape[0], 3), dtype=np.int64)
+    counts = np.zeros(col.shape[0], dtype=np.int64)
+    for t in range(tri.shape[0]):
+        for k in range(3):
+            a = tri[t, 0] if k != 1 else tri[t, 1]
+            b = tri[t, 1] if k == 0 else tri[t, 2]
+            lo, hi = up[a], up[a + 1]
+            while lo < hi:
+                mid = (lo + hi) // 2
+                if col[mid] < b:
+                    lo = mid + 1
+                else:
+                    hi = mid
+            slots[t, k] = lo
+            counts[lo] += 1
+    return slots, counts
+
+
+@numba.njit(cache=True)
+def _has(indptr, nbr, u, x):
+    lo, hi = indptr[u], indptr[u + 1]
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if nbr[mid] < x:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo < indptr[u + 1] and nbr[lo] == x
+
+
+@numba.njit(cache=True)
+def _flat_inside(p, a, b, c, v, flatness):
+    """v within flatness * sqrt(area) of abc's plane and strictly inside abc when projected."""
+    e1 = p[b] - p[a]
+    e2 = p[c] - p[a]
+    nx = e1[1] * e2[2] - e1[2] * e2[1]
+    ny = e1[2] * e2[0] - e1[0] * e2[2]
+    nz = e1[0] * e2[1] - e1[1] * e2[0]
+    n2 = np.sqrt(nx * nx + ny * ny + nz * nz)
+    if n2 == 0.0:
+        return False
+    nx, ny, nz = nx / n2, ny / n2, nz / n2
+    w = p[v] - p[a]
+    h = w[0] * nx + w[1] * ny + w[2] * nz
+    if abs(h) > flatness * np.sqrt(n2 / 2.0):
+        return False
+    q = p[v] - h * np.array([nx, ny, nz])
+    corners = (a, b, c, a)
+    for k in range(3):
+        x, y = p[corners[k]], p[corners[k + 1]]
+        d = y - x
+        r = q - x
+        cx = d[1] * r[2] - d[2] * r[1]
+        cy = d[2] * r[0] - d[0] * r[2]
+        cz = d[0] * r[1] - d[1] * r[0]
+        if cx * nx + cy * ny + cz * nz <= 0.0:
+            return False
+    return True
+
+
+@numba.njit(cache=True)
+def _cap_kind(tri, slots, counts, indptr, nbr, p, flatness):
+    """Per triangle: 0 not a cap, 1 cap over a degree-3 apex, 2 cap over a flat inside apex."""
+    kind = np.zeros(tri.shape[0], dtype=np.int8)
+    for t in range(tri.shape[0]):
+        if min(counts[slots[t, 0]], counts[slots[t, 1]], counts[slots[t, 2]]) < 3:
+            continue
+        a, b, c = tri[t, 0], tri[t, 1], tri[t, 2]
+        i, iend, j, jend = indptr[a], indptr[a + 1], indptr[b], indptr[b + 1]
+        while i < iend and j < jend:  # common neighbours of a and b, then c
+            x, y = nbr[i], nbr[j]
+            if x < y:
+                i += 1
+            elif y < x:
+                j += 1
+            else:
+                if x != c and _has(indptr, nbr, c, x):
+                    if indptr[x + 1] - indptr[x] == 3:
+                        kind[t] = 1
+                        break
+                    if kind[t] == 0 and _flat_inside(p, a, b, c, x, flatness):
+                        kind[t] = 2
+                i += 1
+                j += 1
+    return kind
+
+
+@numba.njit(cache=True)
+def _peel(order, slots, counts):
+    """Drop the triangles of ``order`` in turn while all three of their edges keep >= 3 triangles."""
+    keep = np.ones(slots.shape[0], dtype=np.bool_)
+    for t in order:
+        if min(counts[slots[t, 0]], counts[slots[t, 1]], counts[slots[t, 2]]) >= 3:
+            keep[t] = False
+            for k in range(3):
+                counts[slots[t, k]] -= 1
+    return keep
+
+
+class FaceSet(NamedTuple):
+    """A face rule's result: faces (T, 3) int32 (rows i < j < k, lexicographic), ``candidates``
+    (C, 3) int32 every 3-cycle, ``kept`` (C,) bool which candidates are faces, and
+    ``max_faces_per_edge`` of the faces (0 when there are none)."""
+
+    faces: np.ndarray
+    candidates: np.ndarray
+    kept: np.ndarray
+    max_faces_per_edge: int
+
+
+def face_set(edges: np.ndarray, vertices: np.ndarray, rule: str = DEFAULT_FACE_RULE,
+             flatness: float = DEFAULT_FLATNESS) -> FaceSet:
+    """Apply ``rule`` to the graph of vertices (n, 3) float and undirected edges (E, 2) int."""
+    check_rule(rule)
+    n = len(vertices)
+    e = np.asarray(edges)
+    if e.size and (e.ndim != 2 or e.shape[1] != 2 or not np.issubdtype(e.dtype, np.integer)):
+        raise ValueError(f"edges must be an integer array of shape (E, 2), got {e.dtype} {e.shape}")
+    e = e.reshape(-1, 2).astype(np.int64)
+    if not (e[:, 0] < e[:, 1]).all():
+        e = np.sort(e, axis=1)
+    if len(e) and (e[:, 0].min() < 0 or e[:, 1].max() >= n):
+        raise ValueError(f"edge indices must lie in [0, {n})")
+    e = e[e[:, 0] != e[:, 1]]
+    keys = e[:, 0] * n + e[:, 1]
+    if len(keys) > 1 and not (keys[1:] > keys[:-1]).all():  # label edges come sorted and unique
+        keys = sorted_unique(keys)
+    up, sym, nbr = _graph(keys // n, keys % n, n)
+    col = keys % n
+    t64 = _three_cycles(up, col)
+    tri = t64.astype(np.int32)
+    if len(tri) == 0:
+        return FaceSet(tri, tri, np.zeros(0, dtype=bool), 0)
+    slots, counts = _slots(t64, up, col)
+    if rule == "cycles":
+        return FaceSet(tri, tri, np.ones(len(tri), dtype=bool), int(counts.max()))
+    kind = _cap_kind(t64, slots, counts, sym, nbr, np.asarray(vertices, dtype=np.float64), float(flatness))
+    order = np.concatenate([np.flatnonzero(kind == 1), np.flatnonzero(kind == 2)])
+    kept = _peel(order, slots, counts)  # counts now count kept faces only
+    return FaceSet(tri[kept], tri, kept, int(counts.max()))
+
+
+def faces_from_edges(edges: np.ndarray, vertices: np.ndarray, rule: str = DEFAULT_FACE_RULE) -> np.ndarray:
+    """Faces of a mesh given as vertices (n, 3) float and undirected edges (E, 2) int.
+
+    Returns (T, 3) int32 triangles, rows sorted (i < j < k) and lexicographic, unoriented (see
+    ``reconstruct.orient_like``): every 3-cycle for ``rule="cycles"``, the caps removed for ``"caps"``.
+    """
+    return face_set(edges, vertices, rule).faces
+
+
+def mesh_from_labels(vertex_voxels: np.ndarray, edges: np.ndarray, resolution: int,
+                     rule: str = DEFAULT_FACE_RULE) -> tuple[np.ndarray, np.ndarray]:
+    """Rebuild a mesh from labels: vertex_voxels (n, 3) int voxel indices at ``resolution``, edges
+    (E, 2) int into them. Returns (vertices (n, 3) float32 voxel centres, faces (T, 3) int32 from
+    ``faces_from_edges`` with ``rule``)."""
+    vertices = voxel_centers(vertex_voxels, resolution)
+    return vertices, faces_from_edges(edges, vertices, rule)
