@@ -1,3 +1,3 @@
 """Evaluation: the mesh metrics (one definition each, ``metrics``) and the labels-only oracle (``oracle``)."""
 
-__all__ = ["metrics", "oracle"]
+__all__ = ["fidelity", "metrics", "oracle"]

@@ -32,6 +32,7 @@ import numpy as np
 
 from pipeline.geometry.arrays import sorted_unique
 from pipeline.geometry.labels import voxel_centers
+from pipeline.geometry.mesh import face_cross_at
 
 __all__ = ["FACE_RULES", "DEFAULT_FACE_RULE", "DEFAULT_FLATNESS", "FaceSet", "check_rule", "face_set",
            "faces_from_edges", "mesh_from_labels"]
@@ -158,30 +159,17 @@ def _has(indptr, nbr, u, x):
 
 @numba.njit(cache=True)
 def _flat_inside(p, a, b, c, v, flatness):
-    """v within flatness * sqrt(area) of abc's plane and strictly inside abc when projected."""
-    e1 = p[b] - p[a]
-    e2 = p[c] - p[a]
-    nx = e1[1] * e2[2] - e1[2] * e2[1]
-    ny = e1[2] * e2[0] - e1[0] * e2[2]
-    nz = e1[0] * e2[1] - e1[1] * e2[0]
-    n2 = np.sqrt(nx * nx + ny * ny + nz * nz)
+    """v within flatness * sqrt(area) of abc's plane and strictly inside abc seen along its normal:
+    the three triangles vab, vbc, vca then turn the same way as abc."""
+    nx, ny, nz, n2 = face_cross_at(p, a, b, c)
     if n2 == 0.0:
         return False
-    nx, ny, nz = nx / n2, ny / n2, nz / n2
-    w = p[v] - p[a]
-    h = w[0] * nx + w[1] * ny + w[2] * nz
+    h = ((p[v, 0] - p[a, 0]) * nx + (p[v, 1] - p[a, 1]) * ny + (p[v, 2] - p[a, 2]) * nz) / n2
     if abs(h) > flatness * np.sqrt(n2 / 2.0):
         return False
-    q = p[v] - h * np.array([nx, ny, nz])
-    corners = (a, b, c, a)
-    for k in range(3):
-        x, y = p[corners[k]], p[corners[k + 1]]
-        d = y - x
-        r = q - x
-        cx = d[1] * r[2] - d[2] * r[1]
-        cy = d[2] * r[0] - d[0] * r[2]
-        cz = d[0] * r[1] - d[1] * r[0]
-        if cx * nx + cy * ny + cz * nz <= 0.0:
+    for x, y in ((a, b), (b, c), (c, a)):
+        mx, my, mz, _ = face_cross_at(p, x, y, v)
+        if mx * nx + my * ny + mz * nz <= 0.0:
             return False
     return True
 
