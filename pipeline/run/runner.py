@@ -199,13 +199,13 @@ def run(inputs: list[str], out_dir: str, config: RunConfig, executor=None, *, re
                lambda r, reason: _died_record(r, reason), "normalize", progress)
     records = [{**{k: getattr(r, k) for k in REF_FIELDS}, **norm_stage.record(r.work_key)} for r in refs]
     for r, ref in zip(records, refs):
-        r["_mesh"] = norm_stage.entries[ref.work_key]
+        r["_key"] = ref.work_key
     mark_duplicates(records)
     ok = [r for r in records if r["status"] == AssetStatus.OK]
 
     files = {"meshes": _pack(executor, ok, norm_stage, out_dir, layout.MESH_FILE,
                              lambda r: 12 * (r["n_vertices"] + r["n_faces"]), config.shard_bytes,
-                             layout.MESH_ROW_GROUP, progress, key=lambda r: r["_mesh"]["k"])}
+                             layout.MESH_ROW_GROUP, progress, key=lambda r: r["_key"])}
     _assign(ok, files["meshes"], "mesh_file")
 
     if config.sample is not None:
@@ -227,7 +227,7 @@ def run(inputs: list[str], out_dir: str, config: RunConfig, executor=None, *, re
 def _needs_run(stage: StageDir, key: str, retry_failed: bool) -> bool:
     if not stage.done(key):
         return True
-    return retry_failed and stage.record(key).get("status") == AssetStatus.FAILED
+    return retry_failed and stage.status(key) == AssetStatus.FAILED
 
 
 def batch_size(n_items: int, n_workers: int) -> int:
@@ -268,7 +268,7 @@ def _run_sample(executor, records, norm_stage, out_dir, config: RunConfig, retry
     stage = StageDir(out_dir, "sample", config.sample_key(), fmt.SHARD_SCHEMA)
     stage.load()
     ok = [r for r in records if r["status"] == AssetStatus.OK]
-    todo = [(r["asset_id"], r["_mesh"]) for r in ok if _needs_run(stage, r["asset_id"], retry_failed)]
+    todo = [(r["asset_id"], norm_stage.location(r["_key"])) for r in ok if _needs_run(stage, r["asset_id"], retry_failed)]
     _run_stage(executor, sample_task, todo, lambda item: item[0], stage, (norm_stage, stage, config.sample, config.normalize),
                lambda item, reason: {"status": AssetStatus.FAILED, "reason": f"sample stage: {reason}"}, "sample", progress)
     for r in ok:
@@ -332,7 +332,7 @@ def _pack(executor, records, stage, out_dir, name_format, size_of, target, row_g
         rel = name_format.format(n)
         keys = [key(records[i]) for i in group]
         jobs.append({"path": rel, "abs_path": os.path.join(out_dir, rel), "keys": keys,
-                     "locations": [stage.entries[k] for k in keys],
+                     "locations": [stage.location(k) for k in keys],
                      "asset_ids": [records[i]["asset_id"] for i in group], "previous": previous.get(rel)})
     done = {}
     for job, info in _tasks(executor, pack_task, jobs, stage, row_group, key=lambda j: name_hash(j["path"] + ":" + _members_hash(j["asset_ids"])),

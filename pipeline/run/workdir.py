@@ -4,8 +4,9 @@ Each stage keeps ``_work/<stage>-<key hash>/``:
 
 - ``pieces/<batch hash>.parquet``: the rows (meshes, or shard rows) of one task batch, written to a
   temporary name and renamed into place by the task;
-- ``log.jsonl``: one line per committed asset, ``{"k": work key, "r": record, "p": piece, "i": row}``,
-  appended by the driver only (one writer), after the task that wrote the piece returned. An asset
+- ``log.jsonl``: one line per committed asset, ``[work key, status, piece, row] TAB {record}``
+  (JSON never holds a raw tab, so the scan parses only the short head), appended by the driver only
+  (one writer), after the task that wrote the piece returned. An asset
   counts as done exactly when its line is complete; a torn last line (a killed driver) is ignored.
   The driver reads the whole log in one pass (``load``): resume state is one file, not two per asset.
 
@@ -21,6 +22,7 @@ import glob
 import hashlib
 import json
 import os
+import sys
 import uuid
 from functools import lru_cache
 
@@ -97,41 +99,67 @@ class StageDir:
         self.schema = schema
         os.makedirs(os.path.join(self.root, PIECES_DIR), exist_ok=True)
         self.log_path = os.path.join(self.root, LOG_FILE)
-        self.entries: dict[str, dict] = {}
+        self._index: dict[str, tuple] = {}
+        self._fh = None
 
     # ---- driver side
 
-    def load(self) -> dict[str, dict]:
-        """Every committed entry by work key, read in one pass (last line wins; a torn line is ignored)."""
-        self.entries = {}
+    def load(self) -> int:
+        """Index every committed entry by work key in one pass over the log; returns the count.
+
+        The index holds per asset only (status, piece, row, byte offset of its line): about 300
+        bytes, so a million committed assets fit in a few hundred MB; ``record`` reads the full
+        line back on demand. The last line for a key wins; a torn last line is ignored.
+        """
+        self._index = {}
+        intern = sys.intern
         if os.path.exists(self.log_path):
             with open(self.log_path, "rb") as fh:
+                offset = 0
                 for line in fh:
+                    start, offset = offset, offset + len(line)
                     if not line.endswith(b"\n"):
                         break  # the driver died mid-append: that asset is not committed
                     try:
-                        entry = json.loads(line)
+                        key, status, piece, row = json.loads(line[:line.index(b"\t")])
                     except ValueError:
                         continue
-                    self.entries[entry["k"]] = entry
-        return self.entries
+                    self._index[key] = (intern(status), intern(piece) if piece else None, row, start)
+        return len(self._index)
 
     def done(self, key: str) -> bool:
-        return key in self.entries
+        return key in self._index
+
+    def status(self, key: str) -> str:
+        return self._index[key][0]
+
+    def location(self, key: str) -> dict:
+        """Where the asset's row is: {"p": piece, "i": row} (a failed asset has no row)."""
+        _, piece, row, _ = self._index[key]
+        return {"p": piece, "i": row}
 
     def record(self, key: str) -> dict:
-        return self.entries[key]["r"]
+        """The asset's full record, read back from its log line."""
+        offset = self._index[key][3]
+        if self._fh is None:
+            self._fh = open(self.log_path, "rb")
+        self._fh.seek(offset)
+        line = self._fh.readline()
+        return json.loads(line[line.index(b"\t") + 1:])
 
     def append(self, entries: list[dict]) -> None:
         """Commit a batch of entries (the task that wrote their piece has returned)."""
         if not entries:
             return
-        blob = "".join(json.dumps(e, sort_keys=True, separators=(",", ":")) + "\n" for e in entries)
-        with open(self.log_path, "a") as fh:
-            fh.write(blob)
+        blobs = [(json.dumps([e["k"], e["r"].get("status", ""), e.get("p"), e.get("i")]) + "\t"
+                  + json.dumps(e["r"], sort_keys=True, separators=(",", ":")) + "\n").encode() for e in entries]
+        with open(self.log_path, "ab") as fh:
+            offset = fh.tell()
+            fh.write(b"".join(blobs))
             fh.flush()
-        for e in entries:
-            self.entries[e["k"]] = e
+        for e, blob in zip(entries, blobs):
+            self._index[e["k"]] = (e["r"].get("status", ""), e.get("p"), e.get("i"), offset)
+            offset += len(blob)
 
     # ---- task side
 
@@ -159,8 +187,8 @@ class StageDir:
         return self.read_rows([entry]).to_pylist()[0]
 
     def __getstate__(self) -> dict:
-        """Tasks get the folder, never the driver's million-entry index."""
-        return {**self.__dict__, "entries": {}}
+        """Tasks get the folder, never the driver's million-entry index or its open log."""
+        return {**self.__dict__, "_index": {}, "_fh": None}
 
 
 def write_json_atomic(path: str, value: dict, indent: int | None = None) -> None:

@@ -1,0 +1,111 @@
+"""Resume state at scale: the driver's scan of 1,000,000 committed assets, and the expansion and
+scheduling of a 1,000,000-row input manifest.
+
+    .venv/bin/python bench/bench_resume.py [--assets N]
+
+Writes a synthetic normalize-stage log of N committed assets (records shaped like real ones, one
+line each in ``workdir``'s format, 64 assets per piece) into a temporary folder, then in a fresh child process times
+``StageDir.load`` (the one-pass scan) and the "what is left to do" pass over N refs, and reports
+its peak RSS. Then, in another fresh child, expands an N-row JSONL manifest with uids (the driver
+reads no asset file and stats none) and batches it for scheduling. Targets: scan < 60 s, < 2 GB.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, REPO)
+
+_RECORD = {  # a realistic normalize record (every assets.parquet column the stage fills)
+    "format": "glb", "source_bytes": 1234567, "n_geometries": 3, "n_instances": 5, "skipped_primitives": "{}",
+    "raw_vertices": 45678, "raw_faces": 91234, "removed_out_of_range_faces": 0, "removed_nonfinite_faces": 0,
+    "nonfinite_vertices": 0, "welded_vertices": 1200, "removed_degenerate_faces": 3, "removed_zero_area_faces": 1,
+    "removed_duplicate_faces": 0, "removed_unreferenced_vertices": 10, "n_vertices": 44468, "n_faces": 91230,
+    "n_edges": 136000, "boundary_edges": 12, "nonmanifold_edges": 0, "nonmanifold_vertices": 0, "n_components": 4,
+    "n_holes": 2, "is_watertight": False, "is_two_manifold": True, "is_manifold": False, "genus": 0,
+    "manifold_genus": None, "surface_area": 2.345678, "center": [0.1, 0.2, 0.3], "scale": 12.5, "seconds": 0.1234,
+    "status": "ok", "reason": "",
+}
+
+
+def write_log(folder: str, n: int) -> str:
+    path = os.path.join(folder, "log.jsonl")
+    with open(path, "w") as fh:
+        for i in range(n):
+            rec = dict(_RECORD, asset_id=f"{i:032x}", source_sha256=f"{i:064x}", geometry_hash=f"{i:064x}")
+            head = [f"uid:objaverse-{i:08d}", "ok", f"pieces/{i // 64:032x}.parquet", i % 64]
+            fh.write(json.dumps(head) + "\t" + json.dumps(rec, sort_keys=True, separators=(",", ":")) + "\n")
+    return path
+
+
+def scan(root: str, n: int) -> None:
+    from pipeline.run.workdir import StageDir
+
+    stage = StageDir.__new__(StageDir)
+    stage.root, stage.log_path, stage._fh, stage._index = root, os.path.join(root, "log.jsonl"), None, {}
+    t = time.perf_counter()
+    count = stage.load()
+    t_scan = time.perf_counter() - t
+    t = time.perf_counter()
+    todo = [k for k in (f"uid:objaverse-{i:08d}" for i in range(n + 1000)) if not stage.done(k)]
+    t_todo = time.perf_counter() - t
+    use = resource.getrusage(resource.RUSAGE_SELF)
+    print(f"resume scan: {count:,} committed assets in {t_scan:.1f} s; to-do pass over {n + 1000:,} refs "
+          f"{t_todo:.1f} s ({len(todo):,} left); process CPU {use.ru_utime + use.ru_stime:.1f} s, "
+          f"peak RSS {use.ru_maxrss / 2**10:,.0f} MiB")
+
+
+def expand(manifest: str, n: int) -> None:
+    from pipeline.io.inputs import expand_inputs
+    from pipeline.run.runner import batch_size
+
+    t = time.perf_counter()
+    refs = expand_inputs([manifest])
+    t_expand = time.perf_counter() - t
+    t = time.perf_counter()
+    distinct = list({r.work_key: r for r in reversed(refs)}.values())[::-1]
+    size = batch_size(len(distinct), 2)
+    batches = [distinct[i:i + size] for i in range(0, len(distinct), size)]
+    t_sched = time.perf_counter() - t
+    use = resource.getrusage(resource.RUSAGE_SELF)
+    print(f"manifest: {len(refs):,} rows expanded in {t_expand:.1f} s; {len(batches):,} batches of {size} "
+          f"scheduled in {t_sched:.1f} s; process CPU {use.ru_utime + use.ru_stime:.1f} s, "
+          f"peak RSS {use.ru_maxrss / 2**10:,.0f} MiB")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--assets", type=int, default=1_000_000)
+    parser.add_argument("--child", nargs=2, metavar=("WHAT", "PATH"), help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.child:
+        (scan if args.child[0] == "scan" else expand)(args.child[1], args.assets)
+        return
+    tmp = tempfile.mkdtemp(prefix="lato-bench-resume-")
+    try:
+        t = time.perf_counter()
+        log = write_log(tmp, args.assets)
+        print(f"synthetic log: {args.assets:,} assets, {os.path.getsize(log) / 2**20:,.0f} MiB, written in "
+              f"{time.perf_counter() - t:.0f} s")
+        manifest = os.path.join(tmp, "manifest.jsonl")
+        with open(manifest, "w") as fh:
+            for i in range(args.assets):
+                fh.write(json.dumps({"path": f"objects/{i % 1000:03d}/{i:08d}.glb", "uid": f"objaverse-{i:08d}",
+                                     "license": "by", "source": "objaverse"}) + "\n")
+        for what, path in (("scan", tmp), ("expand", manifest)):
+            subprocess.run([sys.executable, __file__, "--assets", str(args.assets), "--child", what, path], check=True)
+    finally:
+        shutil.rmtree(tmp)
+
+
+if __name__ == "__main__":
+    main()
