@@ -78,41 +78,46 @@ def _samples(row) -> vdf.SurfaceSamples:
 
 
 @numba.njit(cache=True, nogil=True)
-def _first_distinct(draws, mark, need, have):
-    """Walk iid draws, marking values not seen yet, until ``need`` are marked; returns the count."""
+def _first_distinct(draws, bits, need, have):
+    """Walk iid draws, setting the bit of each value not seen yet, until ``need`` are set."""
     for t in range(draws.shape[0]):
         if have >= need:
             break
         d = draws[t]
-        if not mark[d]:
-            mark[d] = True
+        w, b = d >> 6, np.uint64(1) << np.uint64(d & 63)
+        if not bits[w] & b:
+            bits[w] |= b
             have += 1
     return have
 
 
+@numba.njit(cache=True, nogil=True)
+def _set_bits(bits, k):
+    """(k,) int64 positions of the set bits, ascending."""
+    out = np.empty(k, np.int64)
+    c = 0
+    for w in range(bits.shape[0]):
+        x = bits[w]
+        while x:
+            low = x & (~x + np.uint64(1))
+            out[c] = (w << 6) + np.int64(np.log2(np.float64(low)))
+            c += 1
+            x ^= low
+    return out
+
+
 def uniform_subset(n: int, k: int, rng: np.random.Generator) -> np.ndarray:
     """(k,) int64 sorted indices of a uniform random k-subset of range(n): the first k distinct
-    values of an iid uniform stream (sampling without replacement), O(n / 8 + k) work."""
+    values of an iid uniform stream (sampling without replacement), in a bitset of n / 8 bytes."""
     if k >= n:
         return np.arange(n, dtype=np.int64)
-    mark = np.zeros(n, np.bool_)
+    bits = np.zeros((n + 63) // 64, np.uint64)
     have = 0
     while have < k:
         extra = k - have
         draws = rng.integers(0, n, size=extra + extra * k // n + 64)
-        have = _first_distinct(draws, mark, k, have)
-    return _marked(mark, k)
-
-
-@numba.njit(cache=True, nogil=True)
-def _marked(mark, k):
-    out = np.empty(k, np.int64)
-    c = 0
-    for i in range(mark.shape[0]):
-        if mark[i]:
-            out[c] = i
-            c += 1
-    return out
+        have = _first_distinct(draws, bits, k, have)
+    return _set_bits(bits, k)
 
 
 def _transform(vertices: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, float, np.ndarray]:

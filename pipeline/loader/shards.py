@@ -91,8 +91,11 @@ class ShardReader:
             return
         h = hashlib.sha256()
         with self._open_raw(url) as fh:
-            while chunk := fh.read(_HASH_CHUNK):
-                h.update(chunk)
+            if isinstance(fh, pa.MemoryMappedFile):  # hash the mapped pages, no copy
+                h.update(memoryview(fh.read_buffer()))
+            else:
+                while chunk := fh.read(_HASH_CHUNK):
+                    h.update(chunk)
         self.stats["bytes_hashed"] += size
         if h.hexdigest() != entry.sha256:
             raise ShardError(f"shard {url}: sha256 differs from the manifest (corrupted or rewritten); "
@@ -109,7 +112,7 @@ class ShardReader:
         self._check(entry, url)
         raw = self._open_raw(url)
         try:
-            pf = pq.ParquetFile(raw)
+            pf = pq.ParquetFile(raw, pre_buffer=self.manifest.is_remote)  # one range request per row group remotely
             fmt.check_schema(pf.schema_arrow, fmt.SHARD_SCHEMA, url)
         except ValueError as err:
             raw.close()
@@ -135,7 +138,7 @@ class ShardReader:
         """Row group ``group`` of shard ``shard`` (manifest order), only ``columns``."""
         pf = self._parquet(shard)
         try:
-            table = pf.read_row_group(group, columns=columns)
+            table = pf.read_row_group(group, columns=columns, use_threads=False)  # one core per consumer
         except Exception as err:  # noqa: BLE001
             url = self.manifest.url(self.manifest.shards[shard])
             raise ShardError(f"shard {url}: row group {group} cannot be read ({err})") from None
