@@ -290,16 +290,22 @@ def _gallery_section(gallery: list[GalleryItem], options: ReportOptions) -> str:
                  f"{num(r['n_vertex_collisions'])} collisions")
         if g.shown:
             s = g.shown
-            facts += (f"<br>{num(s['points'])} VDF points (up to {num(figures.POINT_LIMIT)} drawn) · {num(s['voxels'])} vertex "
-                      f"voxels at {s['resolution']}³, {num(s['finest'])} at the finest level")
+            points = (f"{num(s['points'])} VDF points (up to {num(figures.POINT_LIMIT)} drawn)" if s["points"]
+                      else "no VDF samples stored")
+            facts += (f"<br>{points} · {num(s['voxels'])} vertex voxels at {s['resolution']}³, "
+                      f"{num(s['finest'])} at the finest level")
         if o:
             facts += (f" · oracle recall {o['face_recall']:.4f}, precision {o['face_precision']:.4f}, "
                       f"CD-L1 {num(o['cd_l1'], 3)}")
         caption = f"<figcaption>{tag}<code>{esc(r['asset_id'])}</code> {esc(_short(r['source'], 90))}<br>{facts}</figcaption>"
         picture = page.img(g.png, f"asset {r['asset_id']}") if g.png else f'<p class="error">could not draw: {esc(g.error)}</p>'
         figs.append(f"<figure>{picture}{caption}</figure>")
-    note = (f'<p class="note">{options.sample} assets drawn with seed {options.seed} from those with a shard row, '
-            f"then the {options.worst} others with the lowest oracle face recall (when recorded). Left: the clean mesh, "
+    n_sample = sum(g.pick.why == "sample" for g in gallery)
+    n_worst = len(gallery) - n_sample
+    worst = (f"then the {n_worst} others with the lowest oracle face recall" if n_worst else
+             "no 'worst recall' picks (the run recorded no oracle recall)" if options.worst else "no 'worst recall' picks")
+    note = (f'<p class="note">{n_sample} asset(s) drawn with seed {options.seed} from those with a shard row, '
+            f"{worst}. Left: the clean mesh, "
             "flat-shaded. Middle: the VDF points (a seeded subsample), coloured by the mean length of their three "
             "displacement vectors. Right: the vertex voxels at the octree's base level R as cubes.</p>")
     return page.section("Gallery", note + '<div class="gallery">' + "".join(figs) + "</div>", "gallery")

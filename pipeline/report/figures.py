@@ -10,7 +10,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.colors import Normalize
 from matplotlib.figure import Figure
-from matplotlib.ticker import FuncFormatter, LogLocator, MaxNLocator, NullLocator
+from matplotlib.ticker import FuncFormatter, LogLocator, MaxNLocator, NullLocator, ScalarFormatter
 
 from pipeline.report import render
 
@@ -85,7 +85,10 @@ def histogram(series: dict[str, np.ndarray], title: str, xlabel: str, log: bool 
             if positive.max() / positive.min() < 1e3:  # few decades: label 1, 2, 5 of each
                 ax.xaxis.set_major_locator(LogLocator(subs=(1.0, 2.0, 5.0)))
             ax.xaxis.set_minor_locator(NullLocator())  # dozens of minor ticks cost more than the plot
-        ax.xaxis.set_major_formatter(FuncFormatter(_human))
+        if log or every.max() >= 1000:
+            ax.xaxis.set_major_formatter(FuncFormatter(_human))
+        else:  # fractions and small counts: plain decimals, no offset (precision 0.9990 .. 1.0000)
+            ax.xaxis.set_major_formatter(ScalarFormatter(useOffset=False))
         ax.yaxis.set_major_locator(MaxNLocator(nbins=5, integer=True))
         median = float(np.median(every))
         shown_median = f"{median:.4f}" if unit_range else _human(float(f"{median:.3g}"))
@@ -190,7 +193,8 @@ def _points_panel(fig, ax, arrays: dict[str, np.ndarray], cam: render.Camera) ->
     points, disp = arrays["points"], arrays["displacements"]
     ax.set_title("VDF points, mean |d|", fontsize=12)
     if not len(points):
-        ax.text(0.5, 0.5, "no VDF samples stored", transform=ax.transAxes, ha="center", va="center", color=INK)
+        ax.text(0.5, 0.5, "no VDF samples stored\n(a --no-samples run)", transform=ax.transAxes, ha="center",
+                va="center", color=INK, fontsize=12)
         return
     keep = render.subsample(len(points), POINT_LIMIT)
     length = np.linalg.norm(disp[keep].astype(np.float64), axis=2).mean(axis=1)

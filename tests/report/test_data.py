@@ -7,12 +7,13 @@ import pyarrow.parquet as pq
 import pytest
 
 from pipeline.format import schema as fmt
-from pipeline.report.data import (Assets, gallery_picks, read_assets, reason_groups, reason_pattern,
+from pipeline.report.data import (CURATION_COLUMNS, Assets, gallery_picks, read_assets, reason_groups, reason_pattern,
                                   threshold_effects)
 
 
 def _table(rows: list[dict], recall=None, precision=None) -> pa.Table:
     table = fmt.table_from_rows(rows, fmt.ASSETS_SCHEMA)
+    table = table.drop_columns([c for c in CURATION_COLUMNS if c in table.column_names])
     if recall is not None:
         table = table.append_column("oracle_face_recall", pa.array(recall, pa.float64()))
         table = table.append_column("oracle_face_precision", pa.array(precision, pa.float64()))

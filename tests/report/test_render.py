@@ -1,11 +1,16 @@
 """The headless rasterizer: coverage, occlusion and the camera's window, against hand-computed
 pictures; voxel cubes; the report package loads no preprocessing stack."""
 
+import json
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
 from pipeline.report import render
-from test_imports import _heavy_loaded_by, _modules_of
+from conftest import REPO
+from test_imports import HEAVY, _modules_of
 
 FRONT = render.Camera(azimuth=0.0, elevation=0.0, center=(0.0, 0.0), half=0.5)  # x right, y up, looking down -z
 
@@ -56,6 +61,12 @@ def test_voxel_cubes_are_closed_boxes_of_the_voxel_size():
     assert (counts == 2).all()  # watertight: each cube edge or diagonal has two triangles
 
 
-@pytest.mark.parametrize("module", _modules_of("pipeline.report"))
-def test_report_imports_no_preprocessing_stack(module):
-    assert _heavy_loaded_by(module) == []
+def test_report_imports_no_preprocessing_stack():
+    """Every module of pipeline.report, imported in one fresh interpreter, loads no dask, pymeshlab,
+    manifold3d or trimesh (the report reads a dataset on any machine that has the read side)."""
+    modules = _modules_of("pipeline.report")
+    code = "".join(f"import {m}\n" for m in modules) + (
+        f"import json, sys\nprint(json.dumps(sorted(m for m in sys.modules if m.split('.')[0] in {HEAVY!r})))\n")
+    out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert len(modules) >= 7 and json.loads(out.stdout.strip().splitlines()[-1]) == []
