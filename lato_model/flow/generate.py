@@ -28,6 +28,11 @@ from pipeline.geometry.labels import active_voxels
 from pipeline.geometry.reconstruct import mesh_from_labels
 
 
+# a decoded edge graph whose mean vertex degree exceeds this is not a mesh (an untrained or broken
+# connection head): it is reported, not triangulated (a near-complete graph has ~n^3/6 3-cycles)
+MAX_MEAN_DEGREE = 64
+
+
 @dataclass
 class GenerationModels:
     """The frozen models of one generation setup, checked to fit together."""
@@ -109,6 +114,10 @@ def decode_mesh(vae: torch.nn.Module, z: SparseTensor) -> tuple[np.ndarray, np.n
     3-cycles of the predicted edges, degenerate ones dropped, unused vertices removed), and counts."""
     out = vae.decode(z)[0]
     finest = int(vae.cfg.base_resolution) << int(vae.cfg.levels)
+    n, e = len(out["vertex_voxels"]), len(out["edges"])
+    if e > MAX_MEAN_DEGREE * max(n, 1) / 2:  # no mesh is this dense; its 3-cycles would not fit in memory
+        empty = np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32)
+        return (*empty, {"decoded_vertices": n, "edges": e, "degenerate_dropped": 0, "edge_graph_too_dense": True})
     vertices, faces = mesh_from_labels(out["vertex_voxels"], out["edges"], finest)
     faces, n_degenerate = drop_degenerate(vertices, faces)
     v, f = compact(vertices, faces)
@@ -118,6 +127,11 @@ def decode_mesh(vae: torch.nn.Module, z: SparseTensor) -> tuple[np.ndarray, np.n
 
 def _finish(v: np.ndarray, f: np.ndarray, record: dict) -> dict:
     problems = validate_mesh(v, f)
+    if record.get("edge_graph_too_dense"):
+        problems.append(f"the decoded edge graph is too dense to be a mesh ({record['edges']:,} edges for "
+                        f"{record['decoded_vertices']:,} vertices); is the VAE trained?")
+    if record.get("problems_structure"):
+        problems.append(record.pop("problems_structure"))
     record.update(mesh_summary(v, f), valid=not problems, problems=problems)
     return record
 

@@ -1,0 +1,160 @@
+"""Flow figures for the README: vertex-count control, time per generated mesh, remeshing vs the VAE.
+
+    .venv/bin/python bench/bench_flow.py --vae out/vae-compact --structure out/flow-structure \
+        --latent out/flow-latent --manifest out/vae-data8/manifest.json --plot docs/flow-loss.png
+
+Prints three markdown tables:
+1. requested vertex count vs the median generated count over seeds (valid meshes only; every
+   generated mesh is checked: faces > 0, indices in range, no degenerate face);
+2. seconds per generated mesh against its face count (the paper's App. B table is the comparison);
+3. geometry-conditioned remeshing (`lato remesh` on each manifest asset, requested = its vertex count)
+   next to the VAE's reconstruction of the same asset: Chamfer L1 / L2 to the asset's clean mesh.
+With --plot, also writes the two flows' training-loss curves (matplotlib PNG).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import os
+import statistics
+import sys
+import time
+
+import numpy as np
+import torch
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from lato_model.flow.generate import decode_mesh, generate_one, load_models, remesh  # noqa: E402
+from lato_model.flow.sampler import SamplerConfig  # noqa: E402
+from lato_model.flow.meshfile import mesh_summary  # noqa: E402
+from pipeline.eval.metrics import mesh_distance_metrics  # noqa: E402
+
+
+def vertex_control(models, requested: list[int], seeds: list[int], sampler: SamplerConfig) -> list[dict]:
+    rows = []
+    for n in requested:
+        for s in seeds:
+            _, _, rec = generate_one(models, n, s, sampler)
+            rows.append(rec)
+            print(f"  requested {n:5d} seed {s}: {rec['vertices']:5d} vertices, {rec['faces']:6d} faces, "
+                  f"{rec['seconds']:.1f} s, valid {rec['valid']}", file=sys.stderr, flush=True)
+    return rows
+
+
+def print_vertex_table(rows: list[dict], requested: list[int]) -> None:
+    print("| requested vertices | median generated (valid meshes) | min–max | valid / generated | median faces |")
+    print("|---:|---:|---:|---:|---:|")
+    for n in requested:
+        rs = [r for r in rows if r["target_vertices"] == n]
+        ok = [r for r in rs if r["valid"]]
+        if ok:
+            vs = [r["vertices"] for r in ok]
+            print(f"| {n:,} | {statistics.median(vs):,.0f} | {min(vs):,}–{max(vs):,} | {len(ok)} / {len(rs)} | "
+                  f"{statistics.median([r['faces'] for r in ok]):,.0f} |")
+        else:
+            print(f"| {n:,} | – | – | 0 / {len(rs)} | – |")
+
+
+def print_time_table(rows: list[dict]) -> None:
+    ok = sorted((r for r in rows if r["valid"]), key=lambda r: r["faces"])
+    print("| faces | seconds per mesh (CPU, 1 thread, batch 1) | active voxels |")
+    print("|---:|---:|---:|")
+    if not ok:
+        return
+    picks = sorted({round(i) for i in np.linspace(0, len(ok) - 1, min(5, len(ok)))})
+    for i in picks:
+        r = ok[i]
+        print(f"| {r['faces']:,} | {r['seconds']:.1f} | {r['active_voxels']:,} |")
+
+
+def remesh_vs_vae(models, manifest: str, sampler: SamplerConfig, seed: int) -> None:
+    from lato_model.train.vae import make_loader
+
+    vae = models.vae
+    print("| asset | vertices (clean) | remesh vertices | remesh CD-L1 | remesh CD-L2 | VAE recon vertices | "
+          "VAE CD-L1 | VAE CD-L2 |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|")
+    sums = {"r1": [], "r2": [], "v1": [], "v2": []}
+    for batch in make_loader(manifest, vae.cfg, shuffle=False, batch_size=1, drop_last=False):
+        gv, gf = batch["vertices"][0], batch["faces"][0]
+        target = int(batch["n_vertices"][0])
+        rv, rf, rec = remesh(models, gv, gf, target, seed, sampler)
+        zv, zf, _ = decode_mesh(vae, vae.encode_latents(batch))
+        cells = [batch["asset_id"][0][:8], f"{len(gv):,}"]
+        for v, f, key in ((rv, rf, "r"), (zv, zf, "v")):
+            if len(f):
+                d = mesh_distance_metrics(v, f, gv, gf, n_points=50_000)
+                sums[key + "1"].append(d["cd_l1"])
+                sums[key + "2"].append(d["cd_l2"])
+                cells += [f"{mesh_summary(v, f)['vertices']:,}", f"{d['cd_l1']:.4f}", f"{d['cd_l2']:.5f}"]
+            else:
+                cells += ["0 faces", "–", "–"]
+        print("| " + " | ".join(cells) + " |", flush=True)
+    mean = {k: (f"{np.mean(v):.4f}" if k.endswith("1") else f"{np.mean(v):.5f}") if v else "–"
+            for k, v in sums.items()}
+    print(f"| **mean** | | | {mean['r1']} | {mean['r2']} | | {mean['v1']} | {mean['v2']} |")
+
+
+def plot_losses(runs: dict[str, str], path: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(runs), figsize=(5 * len(runs), 3.4))
+    for ax, (name, run) in zip(np.atleast_1d(axes), runs.items()):
+        with open(os.path.join(run, "log.csv"), newline="") as fh:
+            rows = list(csv.DictReader(fh))
+        step = np.array([float(r["step"]) for r in rows])
+        loss = np.array([float(r["loss"]) for r in rows])
+        ax.plot(step, loss, lw=0.8, alpha=0.45, label="every 10th step")
+        k = max(1, len(loss) // 20)
+        if len(loss) > k:
+            smooth = np.convolve(loss, np.ones(k) / k, mode="valid")
+            ax.plot(step[k - 1:], smooth, lw=2, label=f"running mean of {k}")
+        ax.set_title(f"{name} flow ({os.path.basename(os.path.normpath(run))})")
+        ax.set_xlabel("step")
+        ax.set_ylabel("flow-matching MSE")
+        ax.grid(alpha=0.3)
+        ax.legend()
+    fig.tight_layout()
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    fig.savefig(path, dpi=110)
+    print(f"wrote {path}", file=sys.stderr)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--vae", required=True)
+    ap.add_argument("--structure", required=True)
+    ap.add_argument("--latent", required=True)
+    ap.add_argument("--manifest", default=None, help="remesh every asset of this manifest (the VAE's training set)")
+    ap.add_argument("--requested", default="25,300,800,1300", help="vertex counts to request (comma separated)")
+    ap.add_argument("--seeds", type=int, default=3, help="seeds per requested count")
+    ap.add_argument("--steps", type=int, default=25)
+    ap.add_argument("--shift", type=float, default=3.0)
+    ap.add_argument("--guidance", type=float, default=3.0)
+    ap.add_argument("--plot", default=None, help="write the loss curves of both runs to this PNG")
+    args = ap.parse_args()
+    if args.plot:
+        plot_losses({"structure": args.structure, "latent": args.latent}, args.plot)
+    torch.manual_seed(0)
+    models = load_models(args.vae, args.latent, args.structure)
+    sampler = SamplerConfig(args.steps, args.shift, args.guidance)
+    requested = [int(x) for x in args.requested.split(",")]
+    print(f"torch threads {torch.get_num_threads()}; sampler {sampler}\n")
+    t0 = time.perf_counter()
+    rows = vertex_control(models, requested, list(range(args.seeds)), sampler)
+    print_vertex_table(rows, requested)
+    print()
+    print_time_table(rows)
+    print(f"\n({len(rows)} meshes in {time.perf_counter() - t0:.0f} s)\n")
+    if args.manifest:
+        remesh_vs_vae(models, args.manifest, sampler, seed=0)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
