@@ -182,8 +182,17 @@ def cmd_report(args) -> int:
 # ---- flows (issue 11): heavy imports (torch, lato_model) stay inside the handlers
 
 
+def _set_threads(args) -> None:
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
+
+
 def cmd_train_flow(args) -> int:
     from lato_model.train.flow import train_flow_from_manifest
+
+    _set_threads(args)
 
     summary = train_flow_from_manifest(args.kind, args.manifest, args.vae, args.out, config=args.config,
                                        steps=args.steps, batch_size=args.batch_size, resume=args.resume,
@@ -199,11 +208,16 @@ def _sampler_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--shift", type=float, default=3.0, help="timestep shift s in t' = s t / (1 + (s - 1) t) (default 3)")
     g.add_argument("--guidance", type=float, default=3.0, help="classifier-free guidance w on c_v (default 3; 0: off)")
     g.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    g.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+    g.add_argument("--face-rule", choices=("cycles", "caps"), default="caps",
+                   help="faces from the decoded edges (pipeline.geometry.faces): every 3-cycle, or without K4 caps "
+                        "(default caps)")
 
 
 def cmd_generate(args) -> int:
     from lato_model.flow.generate import generate_command
 
+    _set_threads(args)
     return generate_command(args)
 
 
@@ -213,6 +227,7 @@ def cmd_remesh(args) -> int:
 
     from lato_model.flow.generate import remesh_command
 
+    _set_threads(args)
     if not os.path.isfile(args.input):
         raise FileNotFoundError(f"input {args.input!r} does not exist (expected a mesh file)")
     raw = load_asset(args.input, max_bytes=args.max_bytes)
@@ -237,6 +252,8 @@ def _add_flow_commands(sub) -> None:
     p.add_argument("--batch-size", type=int, default=None, help="assets per step (default: the config's)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
     p.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch CPU threads (default: torch's; 1 is much faster on a busy shared CPU)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train_flow)
 

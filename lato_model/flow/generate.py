@@ -1,6 +1,6 @@
 """End-to-end generation (paper Sec. 3.3, inference): structure flow -> active voxels -> latent flow
--> T-voxels -> VAE decoder -> vertex voxels and edges -> faces by the shared face rule
-(``pipeline.geometry.reconstruct``, the oracle's) -> a validated mesh file.
+-> T-voxels -> VAE decoder -> vertex voxels and edges -> faces by the project's one face rule (``pipeline.geometry.faces``:
+every 3-cycle of the edge graph, or with ``caps`` the K4 caps removed) -> a validated mesh file.
 
 Conditioning: unconditional (``target_vertices=None``), vertex count (c_v = log N_v on both flows,
 with classifier-free guidance w), and geometry (:func:`remesh`: the structure is the voxelised input
@@ -24,8 +24,8 @@ from lato_model.flow.sampler import SamplerConfig, euler_sample
 from lato_model.models.structure_flow import grid_to_voxels
 from lato_model.sparse import SparseTensor
 from lato_model.train.flow import FlowRun, load_flow_run
+from pipeline.geometry.faces import DEFAULT_FACE_RULE, check_rule, mesh_from_labels
 from pipeline.geometry.labels import active_voxels
-from pipeline.geometry.reconstruct import mesh_from_labels
 
 
 # a decoded edge graph whose mean vertex degree exceeds this is not a mesh (an untrained or broken
@@ -41,16 +41,19 @@ class GenerationModels:
     latent: FlowRun
     structure: FlowRun | None = None
     device: str = "cpu"
+    face_rule: str = DEFAULT_FACE_RULE
 
     @property
     def base_resolution(self) -> int:
         return int(self.vae.cfg.base_resolution)
 
 
-def load_models(vae_run: str, latent_run: str, structure_run: str | None = None,
-                device: str = "cpu") -> GenerationModels:
+def load_models(vae_run: str, latent_run: str, structure_run: str | None = None, device: str = "cpu",
+                face_rule: str = DEFAULT_FACE_RULE) -> GenerationModels:
     """Load a VAE run and flow runs; refuse combinations that were not trained together."""
     from lato_model.train.vae import load_run
+
+    check_rule(face_rule)
 
     vae, _ = load_run(vae_run, map_location=device)
     latent = load_flow_run(latent_run, "latent", device)
@@ -63,7 +66,7 @@ def load_models(vae_run: str, latent_run: str, structure_run: str | None = None,
     if latent.config.model_config().channels != vae.cfg.latent_channels:
         raise ValueError(f"the latent flow makes {latent.config.model_config().channels} channels, the VAE "
                          f"expects {vae.cfg.latent_channels}")
-    return GenerationModels(vae.to(device), latent, structure, device)
+    return GenerationModels(vae.to(device), latent, structure, device, face_rule)
 
 
 def _condition(target_vertices: int | None) -> torch.Tensor | None:
@@ -109,16 +112,17 @@ def sample_latents(run: FlowRun, voxels: np.ndarray, resolution: int, target_ver
 
 
 @torch.no_grad()
-def decode_mesh(vae: torch.nn.Module, z: SparseTensor) -> tuple[np.ndarray, np.ndarray, dict]:
+def decode_mesh(vae: torch.nn.Module, z: SparseTensor,
+                face_rule: str = DEFAULT_FACE_RULE) -> tuple[np.ndarray, np.ndarray, dict]:
     """VAE decoder -> vertices (n, 3) float32 in the normalised cube and faces (m, 3) int32 (the
-    3-cycles of the predicted edges, degenerate ones dropped, unused vertices removed), and counts."""
+    face rule over the predicted edges, degenerate ones dropped, unused vertices removed), and counts."""
     out = vae.decode(z)[0]
     finest = int(vae.cfg.base_resolution) << int(vae.cfg.levels)
     n, e = len(out["vertex_voxels"]), len(out["edges"])
     if e > MAX_MEAN_DEGREE * max(n, 1) / 2:  # no mesh is this dense; its 3-cycles would not fit in memory
         empty = np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32)
         return (*empty, {"decoded_vertices": n, "edges": e, "degenerate_dropped": 0, "edge_graph_too_dense": True})
-    vertices, faces = mesh_from_labels(out["vertex_voxels"], out["edges"], finest)
+    vertices, faces = mesh_from_labels(out["vertex_voxels"], out["edges"], finest, rule=face_rule)
     faces, n_degenerate = drop_degenerate(vertices, faces)
     v, f = compact(vertices, faces)
     return v, f, {"decoded_vertices": int(len(vertices)), "edges": int(len(out["edges"])),
@@ -143,7 +147,8 @@ def generate_one(models: GenerationModels, target_vertices: int | None, seed: in
         raise ValueError("generation from noise needs a structure flow run (--structure)")
     start = time.perf_counter()
     voxels = sample_structure(models.structure, target_vertices, seed, sampler, models.device)
-    record = {"seed": int(seed), "target_vertices": target_vertices, "active_voxels": int(len(voxels))}
+    record = {"seed": int(seed), "target_vertices": target_vertices, "active_voxels": int(len(voxels)),
+              "face_rule": models.face_rule}
     if len(voxels) == 0:
         v, f = np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32)
         record.update(decoded_vertices=0, edges=0, degenerate_dropped=0)
@@ -151,7 +156,7 @@ def generate_one(models: GenerationModels, target_vertices: int | None, seed: in
     else:
         z = sample_latents(models.latent, voxels, models.base_resolution, target_vertices, seed, sampler,
                            models.device)
-        v, f, counts = decode_mesh(models.vae, z)
+        v, f, counts = decode_mesh(models.vae, z, models.face_rule)
         record.update(counts)
     record["seconds"] = round(time.perf_counter() - start, 3)
     return v, f, _finish(v, f, record)
@@ -173,8 +178,9 @@ def remesh(models: GenerationModels, vertices: np.ndarray, faces: np.ndarray, ta
     if len(voxels) == 0:
         raise ValueError("the input mesh meets no voxel (is it empty?)")
     z = sample_latents(models.latent, voxels, models.base_resolution, target_vertices, seed, sampler, models.device)
-    v, f, counts = decode_mesh(models.vae, z)
-    record = {"seed": int(seed), "target_vertices": int(target_vertices), "active_voxels": int(len(voxels)), **counts,
+    v, f, counts = decode_mesh(models.vae, z, models.face_rule)
+    record = {"seed": int(seed), "target_vertices": int(target_vertices), "active_voxels": int(len(voxels)),
+              "face_rule": models.face_rule, **counts,
               "seconds": round(time.perf_counter() - start, 3)}
     return v, f, _finish(v, f, record)
 
@@ -187,7 +193,7 @@ def generate_command(args) -> int:
     """``lato generate``: N meshes into DIR plus DIR/generated.jsonl; exit 1 when one is invalid."""
     if args.n < 1:
         raise ValueError(f"--n must be >= 1, got {args.n}")
-    models = load_models(args.vae, args.latent, args.structure, args.device)
+    models = load_models(args.vae, args.latent, args.structure, args.device, args.face_rule)
     sampler = sampler_from_args(args)
     os.makedirs(args.out, exist_ok=True)
     records = []
@@ -214,7 +220,7 @@ def remesh_command(args, vertices: np.ndarray, faces: np.ndarray, center: np.nda
     """``lato remesh``: the input's normalised mesh (and its ``original = v * scale + center``) in, OUT written."""
     from pipeline.eval.metrics import mesh_distance_metrics
 
-    models = load_models(args.vae, args.latent, None, args.device)
+    models = load_models(args.vae, args.latent, None, args.device, args.face_rule)
     v, f, rec = remesh(models, vertices, faces, args.vertices, args.seed, sampler_from_args(args))
     if not rec["valid"]:
         print(f"lato remesh: the generated mesh is invalid ({'; '.join(rec['problems'])}); nothing written")
