@@ -23,7 +23,7 @@ from pipeline.format import schema as fmt
 from pipeline.geometry.faces import DEFAULT_FACE_RULE, face_set
 from pipeline.geometry.labels import vertex_octree, voxel_centers
 
-__all__ = ["FIDELITY_KEYS", "FIDELITY_VERSION", "figures", "figures_from_row"]
+__all__ = ["FIDELITY_KEYS", "FIDELITY_VERSION", "figures", "figures_from_row", "sample_row_and_figures"]
 
 FIDELITY_KEYS = ("oracle_face_recall", "oracle_face_precision", "collision_rate", "max_faces_per_edge")
 FIDELITY_VERSION = 1  # bump when the figures' definition changes (part of the sample stage's key)
@@ -97,3 +97,16 @@ def figures_from_row(row: dict, rule: str = DEFAULT_FACE_RULE) -> dict:
     edges = fmt.from_blob(row["edges"], "<i4", 2)
     vertex_map = vertex_octree(vertices, base, levels).vertex_map
     return figures(faces, vertex_map, finest, edges, base << levels, rule)
+
+
+def sample_row_and_figures(asset_id: str, vertices: np.ndarray, faces: np.ndarray, center, scale: float,
+                           config) -> tuple[dict, dict]:
+    """The sample stage's work for one clean mesh: its shard row (``codec.sample_row``) and ``figures``
+    (run together in the guarded child, so the figures count against the same time limit)."""
+    from pipeline.format.codec import sample_row
+
+    row = sample_row(asset_id, vertices, faces, center, scale, config)
+    levels, base = config.levels, config.base_resolution
+    vertex_map = vertex_octree(vertices, base, levels).vertex_map
+    finest = fmt.from_blob(row["vertex_voxels"], "<u2", 3).astype(np.int64)
+    return row, figures(faces, vertex_map, finest, fmt.from_blob(row["edges"], "<i4", 2), base << levels)

@@ -19,20 +19,21 @@ from pipeline.format import schema as fmt
 from pipeline.geometry.labels import vertex_octree
 from pipeline.errors import AssetStatus
 from pipeline.eval.metrics import face_recall_precision, mesh_distance_metrics
-from pipeline.geometry.reconstruct import mesh_from_labels
+from pipeline.geometry.faces import DEFAULT_FACE_RULE, mesh_from_labels
 
 __all__ = ["METRIC_KEYS", "oracle_row", "run_oracle", "format_table"]
 
 METRIC_KEYS = ("face_recall", "face_precision", "collision_rate", "cd_l1", "cd_l2", "hd", "nc")
 
 
-def oracle_row(row: dict, n_points: int = 100_000, seed: int = 0) -> dict:
-    """Metrics of one shard row's label reconstruction against its clean mesh."""
+def oracle_row(row: dict, n_points: int = 100_000, seed: int = 0, face_rule: str = DEFAULT_FACE_RULE) -> dict:
+    """Metrics of one shard row's label reconstruction (faces by ``face_rule``, ``pipeline.geometry.faces``)
+    against its clean mesh."""
     vertices, faces = fmt.decode_mesh_row(row)
     levels, base = int(row["levels"]), int(row["base_resolution"])
     finest = fmt.from_blob(row["vertex_voxels"], "<u2", 3).astype(np.int64)
     edges = fmt.from_blob(row["edges"], "<i4", 2)
-    rec_v, rec_f = mesh_from_labels(finest, edges, base << levels)
+    rec_v, rec_f = mesh_from_labels(finest, edges, base << levels, face_rule)
     vertex_map = vertex_octree(vertices, base, levels).vertex_map
     out = {"asset_id": row["asset_id"], "n_vertices": int(row["n_vertices"]), "n_faces": int(row["n_faces"]),
            "n_rebuilt_vertices": len(rec_v), "n_rebuilt_faces": len(rec_f),
@@ -46,7 +47,8 @@ def oracle_row(row: dict, n_points: int = 100_000, seed: int = 0) -> dict:
     return out
 
 
-def run_oracle(out_dir: str, json_path: str | None = None, n_points: int = 100_000) -> tuple[list[dict], dict]:
+def run_oracle(out_dir: str, json_path: str | None = None, n_points: int = 100_000,
+               face_rule: str = DEFAULT_FACE_RULE) -> tuple[list[dict], dict]:
     """Per-asset metrics for every sampled asset, and their means; optionally one JSON line each."""
     records = [r for r in layout.read_assets(out_dir) if r["status"] == AssetStatus.OK and r.get("shard_file")]
     if not records:
@@ -56,7 +58,7 @@ def run_oracle(out_dir: str, json_path: str | None = None, n_points: int = 100_0
         table = pq.read_table(os.path.join(out_dir, shard))
         fmt.check_schema(table.schema, fmt.SHARD_SCHEMA, shard)
         for row in table.to_pylist():
-            results.append(oracle_row(row, n_points=n_points))
+            results.append(oracle_row(row, n_points=n_points, face_rule=face_rule))
     if json_path:
         with open(json_path, "w") as fh:
             for r in results:

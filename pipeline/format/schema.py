@@ -30,9 +30,11 @@ _ASSET_FIELDS = [
     ("path", pa.string(), "file path read"),
     ("license", pa.string(), "manifest 'license' column ('' when absent)"),
     ("uid", pa.string(), "manifest 'uid' column ('' when absent)"),
+    ("name", pa.string(), "manifest 'name' column (Objaverse annotation name; '' when absent), for attribution"),
     ("status", pa.string(), " | ".join(AssetStatus)),
     ("reason", pa.string(), "why the asset is not ok ('' only when ok); filtered: 'rule: detail'"),
-    ("duplicate_of", pa.string(), "asset_id of the first asset with identical id or cleaned geometry"),
+    ("duplicate_of", pa.string(), "asset_id of the first asset with identical id, cleaned geometry or near-identical shape"),
+    ("similarity", pa.float64(), "duplicates: 1.0 when identical, else the near-duplicate similarity (pipeline.geometry.neardup)"),
     ("format", pa.string(), "format read from the content (glb, gltf, obj, ply, stl, off)"),
     ("source_bytes", pa.int64(), "file size"),
     ("source_sha256", pa.string(), "sha256 of the file bytes"),
@@ -76,6 +78,10 @@ _ASSET_FIELDS = [
     ("row_bytes", pa.int64(), "sample stage: uncompressed bytes of the shard row"),
     ("shard_file", pa.string(), "sample stage: file under shards/ that holds the row ('' unless ok)"),
     ("sample_seconds", pa.float64(), "sample stage: wall time spent on this asset"),
+    ("oracle_face_recall", pa.float64(), "sample stage: share of the clean faces the labels alone rebuild (face rule 'caps')"),
+    ("oracle_face_precision", pa.float64(), "sample stage: share of the faces rebuilt from the labels that are clean faces"),
+    ("collision_rate", pa.float64(), "sample stage: share of vertices merged into another's finest voxel"),
+    ("max_faces_per_edge", pa.int64(), "sample stage: most faces on one edge of the mesh rebuilt from the labels"),
 ]
 
 ASSETS_SCHEMA = pa.schema([pa.field(n, t) for n, t, _ in _ASSET_FIELDS], metadata={"schema_version": str(SCHEMA_VERSION)})

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from pipeline.io.load import MESH_EXTENSIONS
 
 MANIFEST_EXTENSIONS = (".jsonl", ".csv", ".parquet")
-MANIFEST_COLUMNS = ("path", "uid", "license", "source")
+MANIFEST_COLUMNS = ("path", "uid", "license", "source", "name")
 MAX_UID_CHARS = 1024
 
 
@@ -38,6 +38,7 @@ class AssetRef:
     source: str
     license: str = ""
     uid: str = ""
+    name: str = ""  # e.g. the Objaverse annotation's name (for attribution)
     error: str = ""  # set when the input itself is unusable (missing file, bad manifest row)
     work_key: str = ""
 
@@ -46,11 +47,22 @@ class InputError(Exception):
     """An input argument (not an asset) is unusable: the whole command stops before any work."""
 
 
-def expand_inputs(inputs: list[str]) -> list[AssetRef]:
-    """Assets named by ``inputs``, in order: manifests row by row, folders sorted by path."""
+def expand_inputs(inputs: list[str], input_format: str | None = None) -> list[AssetRef]:
+    """Assets named by ``inputs``, in order: manifests row by row, folders sorted by path.
+
+    An Objaverse 1.0 root or Objaverse-XL metadata Parquet is detected (``pipeline.io.objaverse``);
+    ``input_format`` ('objaverse' / 'objaverse-xl') reads every input that way instead."""
+    from pipeline.io import objaverse
+
     rows: list[dict] = []
     for item in inputs:
-        if os.path.isdir(item):
+        layout = input_format or objaverse.detect(item)
+        if layout:
+            try:
+                rows.extend(objaverse.read(item, layout))
+            except objaverse.ObjaverseError as err:
+                raise InputError(str(err)) from None
+        elif os.path.isdir(item):
             rows.extend({"path": p} for p in _walk_meshes(item))
         elif item.lower().endswith(MANIFEST_EXTENSIONS) and os.path.isfile(item):
             rows.extend(read_manifest(item))
@@ -163,7 +175,7 @@ def _to_ref(index: int, row: dict) -> AssetRef:
     path = row.get("path", "")
     uid = row.get("uid", "")
     source = row.get("source", "") or path
-    error, key = "", ""
+    error, key = row.get("error", ""), ""  # 'error': set by the Objaverse readers (manifests cannot)
     if not path:
         error = "manifest row has an empty 'path'"
     elif "://" in path:
@@ -179,6 +191,6 @@ def _to_ref(index: int, row: dict) -> AssetRef:
         asset_id = "missing-" + hashlib.sha256(path.encode("utf-8", "surrogatepass")).hexdigest()[:24]
     key = f"uid:{uid}" if uid else key or f"error:{asset_id}"
     return AssetRef(input_index=index, asset_id=asset_id, path=path, source=source, license=row.get("license", ""),
-                    uid=uid, error=error, work_key=key)
+                    uid=uid, name=row.get("name", ""), error=error, work_key=key)
 
 

@@ -31,11 +31,13 @@ from pipeline.run.guard import run_guarded
 from pipeline.format.layout import file_digest
 from pipeline.io.inputs import AssetRef, expand_inputs
 from pipeline.run.normalize import NormalizeConfig, mark_duplicates, normalize_asset, preload
+from pipeline.run.curate import CurationConfig, apply_fidelity_filters, licence_rule, mark_near_duplicates
+from pipeline.eval.fidelity import FIDELITY_VERSION
 from pipeline.format.codec import SampleConfig, warm_up
 from pipeline.run.outdir import prepare_out_dir, remove_unlisted
 from pipeline.run.workdir import StageDir, config_hash, library_versions, name_hash, stage_code_version, write_json_atomic
 
-REF_FIELDS = ("asset_id", "source", "path", "license", "uid", "input_index")
+REF_FIELDS = ("asset_id", "source", "path", "license", "uid", "name", "input_index")
 MAX_BATCH = 64  # assets per task at most (fewer when there are few assets per worker)
 _GUARD_FIELDS = ("timeout_s", "max_memory_gb", "isolate")  # decide failures of bad assets, not content
 
@@ -45,20 +47,21 @@ class RunConfig:
     normalize: NormalizeConfig = field(default_factory=NormalizeConfig)
     sample: SampleConfig | None = None  # None: a normalize-only run
     shard_bytes: int = 256 << 20
+    curation: CurationConfig = field(default_factory=CurationConfig)  # applied on the driver
 
     def normalize_key(self) -> dict:
         return {k: v for k, v in self.normalize.to_dict().items() if k not in _GUARD_FIELDS}
 
     def sample_key(self) -> dict:
-        return {"normalize": self.normalize_key(), "sample": self.sample.to_dict()}
+        return {"normalize": self.normalize_key(), "sample": self.sample.to_dict(), "fidelity": FIDELITY_VERSION}
 
     def to_dict(self) -> dict:
         return {"normalize": self.normalize.to_dict(), "sample": self.sample.to_dict() if self.sample else None,
-                "shard_bytes": self.shard_bytes}
+                "shard_bytes": self.shard_bytes, "curation": self.curation.to_dict()}
 
     def content_hash(self) -> str:
         key = {"normalize": self.normalize_key(), "sample": self.sample.to_dict() if self.sample else None,
-               "shard_bytes": self.shard_bytes}
+               "shard_bytes": self.shard_bytes, "curation": self.curation.to_dict()}
         return config_hash(key)
 
 
@@ -126,7 +129,8 @@ def sample_task(batch: list[tuple], meshes: StageDir, stage: StageDir, config: S
     Arrow's allocator and thread pool are not safe to use in a child forked from a threaded process.
     """
     from pipeline.errors import AssetError
-    from pipeline.format.codec import row_stats, sample_row
+    from pipeline.eval.fidelity import sample_row_and_figures
+    from pipeline.format.codec import row_stats
 
     preload()
     warm_up()
@@ -136,9 +140,9 @@ def sample_task(batch: list[tuple], meshes: StageDir, stage: StageDir, config: S
         mesh = meshes.read_piece_row(mesh_entry)
         vertices, faces = fmt.decode_mesh_row(mesh)
         try:
-            row = run_guarded(sample_row, asset_id, vertices, faces, mesh["center"], mesh["scale"], config,
-                              limits=normalize.limits())
-            record = {"status": AssetStatus.OK, **row_stats(row)}
+            row, figures = run_guarded(sample_row_and_figures, asset_id, vertices, faces, mesh["center"], mesh["scale"],
+                                       config, limits=normalize.limits())
+            record = {"status": AssetStatus.OK, **row_stats(row), **figures}
         except AssetError as err:
             row, record = None, {"status": AssetStatus.FAILED, "reason": f"sample stage: {err}"}
         record["sample_seconds"] = round(time.perf_counter() - start, 4)
@@ -179,7 +183,7 @@ def _members_hash(asset_ids: list[str]) -> str:
 
 
 def run(inputs: list[str], out_dir: str, config: RunConfig, executor=None, *, retry_failed: bool = False,
-        progress: bool = True, force: bool = False) -> Summary:
+        progress: bool = True, force: bool = False, input_format: str | None = None) -> Summary:
     """Run every stage over ``inputs`` into ``out_dir``; resumable and deterministic.
 
     Raises ``OutDirError`` (before any work) when ``out_dir`` holds files of unknown origin or the
@@ -187,20 +191,24 @@ def run(inputs: list[str], out_dir: str, config: RunConfig, executor=None, *, re
     """
     executor = executor or LocalExecutor()
     started = time.perf_counter()
-    refs = expand_inputs(inputs)
+    refs = expand_inputs(inputs, input_format)
     prepare_out_dir(out_dir, writes_shards=config.sample is not None, force=force)
     distinct = list({r.work_key: r for r in reversed(refs)}.values())[::-1]
     norm_stage = StageDir(out_dir, "normalize", config.normalize_key(), fmt.MESHES_SCHEMA)
     norm_stage.load()
 
-    todo = [r for r in distinct if _needs_run(norm_stage, r.work_key, retry_failed)]
+    banned = {r.work_key: rule for r in distinct if (rule := licence_rule(r.license, config.curation))}
+    todo = [r for r in distinct if r.work_key not in banned and _needs_run(norm_stage, r.work_key, retry_failed)]
     ran = {"normalize tasks run": len(todo)}
     _run_stage(executor, normalize_task, todo, lambda r: r.work_key, norm_stage, (norm_stage, config.normalize),
                lambda r, reason: _died_record(r, reason), "normalize", progress)
-    records = [{**{k: getattr(r, k) for k in REF_FIELDS}, **norm_stage.record(r.work_key)} for r in refs]
+    records = [{**{k: getattr(r, k) for k in REF_FIELDS}, **(norm_stage.record(r.work_key) if r.work_key not in banned
+               else {"status": AssetStatus.FILTERED, "reason": banned[r.work_key]})} for r in refs]
     for r, ref in zip(records, refs):
         r["_key"] = ref.work_key
     mark_duplicates(records)
+    if config.curation.near_duplicates:
+        mark_near_duplicates(records, lambda r: fmt.decode_mesh_row(norm_stage.read_piece_row(norm_stage.location(r["_key"]))))
     ok = [r for r in records if r["status"] == AssetStatus.OK]
 
     files = {"meshes": _pack(executor, ok, norm_stage, out_dir, layout.MESH_FILE,
@@ -276,6 +284,7 @@ def _run_sample(executor, records, norm_stage, out_dir, config: RunConfig, retry
         if rec["status"] == AssetStatus.FAILED:
             r["status"], r["reason"] = AssetStatus.FAILED, rec["reason"]
         r.update({k: v for k, v in rec.items() if k not in ("status", "reason")})
+    apply_fidelity_filters(ok, config.curation)
     sampled = [r for r in ok if r["status"] == AssetStatus.OK]
     shards = _pack(executor, sampled, stage, out_dir, layout.SHARD_FILE, lambda r: r["row_bytes"],
                    config.shard_bytes, fmt.SHARD_ROW_GROUP, progress, key=lambda r: r["asset_id"])
