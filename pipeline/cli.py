@@ -20,6 +20,7 @@ def _add_normalize_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--timeout", type=float, default=300.0, help="per-asset time limit in seconds (default 300)")
     g.add_argument("--max-memory-gb", type=float, default=8.0, help="per-asset memory limit in GiB (default 8)")
     g.add_argument("--no-isolate", action="store_true", help="run assets in this process (no time/memory guard; for debugging)")
+    _add_curation_options(p)
     p.add_argument("--max-failed", type=int, default=0,
                    help=f"exit {EXIT_ASSETS_FAILED} when more than this many assets fail (default 0; -1: never)")
 
@@ -89,14 +90,15 @@ def _run(args, sample) -> int:
     missing = [i for i in args.inputs if not os.path.exists(i)]
     if missing:  # before a cluster is started for nothing
         raise InputError(f"input {missing[0]!r} does not exist (expected a mesh file, a folder or a manifest)")
-    config = RunConfig(normalize=normalize_config(args), sample=sample, shard_bytes=args.shard_bytes)
+    config = RunConfig(normalize=normalize_config(args), sample=sample, shard_bytes=args.shard_bytes,
+                       curation=curation_config(args))
     check_out_dir(args.out, writes_shards=sample is not None, force=args.force)  # before a cluster starts
     executor = make_executor(args.workers, args.scheduler, worker_setup=preload)
     try:
         if executor.dashboard:
             print(f"dask dashboard: {executor.dashboard}", flush=True)
         summary = run(args.inputs, args.out, config, executor, retry_failed=args.retry_failed, progress=not args.quiet,
-                      force=args.force)
+                      force=args.force, input_format=args.input_format)
     finally:
         executor.close()
     print(summary.text())
@@ -112,6 +114,8 @@ def cmd_shards(args) -> int:
     from pipeline.format.codec import SampleConfig
 
     validate_options(args)
+    if args.dry_run_filters:
+        return cmd_filters(args, from_shards=True)
     sample = SampleConfig(n_points=args.points, seed=args.seed, base_resolution=args.resolution, levels=args.levels,
                           edge_fraction=args.edge_fraction, edge_voxels=args.edge_voxels,
                           samples=not args.no_samples)
@@ -145,7 +149,7 @@ def cmd_show(args) -> int:
 def cmd_oracle(args) -> int:
     from pipeline.eval.oracle import format_table, run_oracle
 
-    results, summary = run_oracle(args.dir, args.json, n_points=args.points)
+    results, summary = run_oracle(args.dir, args.json, n_points=args.points, face_rule=args.face_rule)
     print(format_table(results, summary))
     if args.json:
         print(f"wrote {args.json}")
@@ -317,6 +321,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="store mesh and labels only, no VDF samples (about 100x smaller at K = 819,200); "
                         "train with StreamingMeshDataset(resample=True), which draws --points points per epoch")
     _add_normalize_options(p)
+    _add_fidelity_filters(p)
     _add_run_options(p, default_workers=None)
     p.set_defaults(func=cmd_shards)
 
@@ -332,6 +337,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("dir", metavar="DIR")
     p.add_argument("--json", metavar="PATH", default=None, help="write one JSON object per asset (JSON lines)")
     p.add_argument("--points", type=int, default=100_000, help="surface points per side for the distances (default 100k)")
+    _add_face_rule_option(p)
     p.set_defaults(func=cmd_oracle)
 
     p = sub.add_parser("format", help="print the on-disk format: every table's columns, types and meaning",
@@ -362,7 +368,102 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--npz", required=True, metavar="PATH")
     p.set_defaults(func=cmd_show)
     _add_flow_commands(sub)
+    _add_curation_commands(sub)
     return parser
+
+
+# --------------------------------------------------------------------------------------------- curation (issue 12)
+
+
+def _add_curation_options(p: argparse.ArgumentParser) -> None:
+    from pipeline.io.objaverse import INPUT_FORMATS
+
+    g = p.add_argument_group("inputs, licences and near-duplicates")
+    g.add_argument("--input-format", choices=INPUT_FORMATS, default=None,
+                   help="read INPUT as an Objaverse 1.0 root (glbs/, object-paths.json, metadata/) or an Objaverse-XL "
+                        "metadata Parquet with local paths (default: detected)")
+    g.add_argument("--licenses", metavar="LIST", default=None,
+                   help="keep only these licences, comma-separated (e.g. cc-by-4.0,cc0-1.0); others end 'filtered: licence'")
+    g.add_argument("--no-near-duplicates", action="store_true",
+                   help="do not mark near-duplicates (same shape re-exported); exact duplicates are still marked")
+
+
+def _add_fidelity_filters(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("fidelity filters (labels-only figures of the sample stage, in assets.parquet)")
+    g.add_argument("--min-face-recall", type=float, default=None, help="filter assets whose oracle_face_recall is lower")
+    g.add_argument("--min-face-precision", type=float, default=None, help="filter assets whose oracle_face_precision is lower")
+    g.add_argument("--max-collision-rate", type=float, default=None, help="filter assets whose collision_rate is higher")
+    g.add_argument("--dry-run-filters", action="store_true",
+                   help="compute nothing: print what these thresholds would remove from the run already in --out")
+
+
+def _add_face_rule_option(p: argparse.ArgumentParser) -> None:
+    from pipeline.geometry.faces import DEFAULT_FACE_RULE, FACE_RULES
+
+    p.add_argument("--face-rule", choices=FACE_RULES, default=DEFAULT_FACE_RULE,
+                   help=f"faces from the edge graph: every 3-cycle ('cycles', the paper's) or 3-cycles minus K4 caps "
+                        f"('caps'; default {DEFAULT_FACE_RULE})")
+
+
+def curation_config(args):
+    from pipeline.run.curate import CurationConfig
+
+    licences = tuple(x for x in args.licenses.split(",") if x.strip()) if args.licenses is not None else None
+    return CurationConfig(licenses=licences, near_duplicates=not args.no_near_duplicates,
+                          min_face_recall=getattr(args, "min_face_recall", None),
+                          min_face_precision=getattr(args, "min_face_precision", None),
+                          max_collision_rate=getattr(args, "max_collision_rate", None))
+
+
+def _values(text: str | None, option: str) -> list[float]:
+    try:
+        return [float(x) for x in text.split(",") if x.strip()] if text else []
+    except ValueError:
+        raise UsageError(f"{option} must be a comma-separated list of numbers (got {text!r})") from None
+
+
+def cmd_filters(args, from_shards: bool = False) -> int:
+    from pipeline.format import layout
+    from pipeline.run.curate import filter_report, format_filter_report
+
+    folder = args.out if from_shards else args.dir
+    if from_shards:
+        thresholds = {k: [v] for k in ("min_face_recall", "min_face_precision", "max_collision_rate")
+                      if (v := getattr(args, k)) is not None}
+    else:
+        thresholds = {k: _values(getattr(args, k), "--" + k.replace("_", "-"))
+                      for k in ("min_face_recall", "min_face_precision", "max_collision_rate")}
+    records = layout.read_assets(folder)
+    if not any(r.get("oracle_face_recall") is not None for r in records):
+        raise ValueError(f"{folder}: no fidelity figures in assets.parquet (run `lato shards` first)")
+    print(format_filter_report(filter_report(records, thresholds)))
+    return 0
+
+
+def cmd_attribution(args) -> int:
+    from pipeline.run.attribution import write_attribution
+
+    n = write_attribution(args.dir, args.out)
+    print(f"wrote {args.out}: {n} assets")
+    return 0
+
+
+def _add_curation_commands(sub) -> None:
+    p = sub.add_parser("filters", help="what each fidelity threshold would remove from a finished run (computes nothing)",
+                       description="Read DIR/assets.parquet and print, per threshold, the assets and faces it removes and "
+                                   "the worst decile (p10) of face recall and precision in what remains.")
+    p.add_argument("dir", metavar="DIR")
+    p.add_argument("--min-face-recall", metavar="LIST", default="0.9,0.95,0.99", help="thresholds, comma-separated (default 0.9,0.95,0.99)")
+    p.add_argument("--min-face-precision", metavar="LIST", default="0.95,0.99,0.995", help="(default 0.95,0.99,0.995)")
+    p.add_argument("--max-collision-rate", metavar="LIST", default="0.01,0.05,0.1", help="(default 0.01,0.05,0.1)")
+    p.set_defaults(func=cmd_filters)
+
+    p = sub.add_parser("attribution", help="list every ok asset's uid, name or source and licence (CC-BY attribution)",
+                       description="Write the attribution list of a dataset folder: one entry per ok asset with its uid, "
+                                   "name (or source) and licence, as Markdown (.md) or CSV (.csv).")
+    p.add_argument("dir", metavar="DIR")
+    p.add_argument("--out", required=True, metavar="PATH", help="ATTRIBUTION.md or .csv")
+    p.set_defaults(func=cmd_attribution)
 
 
 def main(argv: list[str] | None = None) -> int:
