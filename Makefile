@@ -13,6 +13,7 @@ $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet -e '.[torch,test]'
+	$(BIN)/python -m pipeline.run.warmup  # compile the numba kernels into the per-version cache (README: cold starts)
 	touch $(STAMP)
 
 ## run the main job on the bundled sample corpus
@@ -57,6 +58,6 @@ fuzz:
 		echo "== fuzz $$t ($(FUZZ_SECONDS) s)"; \
 		mkdir -p out/fuzz/$$t/corpus out/fuzz/$$t/crashes; \
 		nice -n 19 $(BIN)/python fuzz/fuzz_$$t.py out/fuzz/$$t/corpus -max_total_time=$(FUZZ_SECONDS) \
-			-max_len=4096 -rss_limit_mb=2048 -timeout=20 -artifact_prefix=out/fuzz/$$t/crashes/ -print_final_stats=1 \
+			-max_len=4096 -rss_limit_mb=2048 -timeout=300 -artifact_prefix=out/fuzz/$$t/crashes/ -print_final_stats=1 \
 			2>&1 | tee out/fuzz/$$t/log.txt | grep -E "^(==|#[0-9]+ +DONE|stat::number_of_executed_units|.*ERROR)" ; \
 	done

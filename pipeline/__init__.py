@@ -18,6 +18,10 @@ Rooms, each importing only rooms listed before it:
 """
 
 __version__ = "0.1.0"
+
+from pipeline import _cache  # noqa: E402 - before any numba import: compiled kernels go to a per-version cache folder
+
+_cache.configure()
 __all__ = ["process_asset", "__version__"]
 
 
