@@ -7,12 +7,14 @@ self-attention). Paper config: the grid is first compressed by :class:`Occupancy
 latent; the paper fine-tunes TRELLIS's pretrained one, whose weights cannot be fetched here).
 
 The condition is c_v = log(n_vertices) (the only condition available without image features; the
-paper conditions this stage on an image, whose DINOv2 slot is ``image_features`` and is off here).
+paper conditions this stage on an image: see :class:`ImageEncoder`, the slot for DINOv2 features,
+which is off here because no encoder weights can be fetched).
 """
 
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, fields
+from typing import Protocol
 
 import torch
 import torch.nn.functional as F
@@ -22,6 +24,16 @@ from lato_model.models.dit import (AdaLNBlock, FinalLayer, MultiHeadSelfAttentio
                                    TimestepEmbedder, sincos_position)
 
 CONDITIONS = ("none", "vertices")
+
+
+class ImageEncoder(Protocol):
+    """The image-conditioning slot (off here). An encoder maps (B, 3, H, W) images in [0, 1] to
+    (B, L, D) patch tokens (TRELLIS: DINOv2 ViT-L/14 with registers at 518 px, L = 1369 + 5, D = 1024,
+    layer-normalised); a conditioned flow would cross-attend to them in every block, with a zero
+    token sequence as the null condition for guidance. No weights can be fetched on this machine, so
+    ``condition="image"`` is refused rather than faked."""
+
+    def __call__(self, images: torch.Tensor) -> torch.Tensor: ...
 
 
 @dataclass(frozen=True)
@@ -40,6 +52,9 @@ class StructureFlowConfig:
     def __post_init__(self):
         if self.resolution % self.patch:
             raise ValueError(f"resolution {self.resolution} is not divisible by patch {self.patch}")
+        if self.condition == "image":
+            raise ValueError("image conditioning needs DINOv2 features (see ImageEncoder); no encoder weights "
+                             "can be fetched here: use condition 'vertices' or 'none'")
         if self.condition not in CONDITIONS:
             raise ValueError(f"condition must be one of {CONDITIONS}, got {self.condition!r}")
         if self.width % self.heads:

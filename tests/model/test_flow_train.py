@@ -152,6 +152,8 @@ def test_config_errors():
         load_flow_config("nope", "structure")
     with pytest.raises(ValueError, match="unknown"):
         tiny("structure", model={"resolution": 16, "bogus": 1})
+    with pytest.raises(ValueError, match="DINOv2"):
+        tiny("structure", model={"resolution": 16, "condition": "image"})
     with pytest.raises(ValueError, match="divisible"):
         tiny("structure", model={"resolution": 15, "patch": 4})
     assert load_flow_config("compact", "latent").model_config().channels == 16
