@@ -167,7 +167,8 @@ def cmd_format(args) -> int:
 def cmd_report(args) -> int:
     from pipeline.report import ReportOptions, build_report
 
-    options = ReportOptions(sample=args.sample, worst=args.worst, seed=args.seed, oracle_points=args.oracle_points)
+    options = ReportOptions(sample=args.sample, worst=args.worst, seed=args.seed, oracle_points=args.oracle_points,
+                            oracle_json=args.oracle)
     info = build_report(args.dir, args.out, options)
     print(f"wrote {info['path']}: {info['bytes'] / 2**20:.1f} MiB, {info['images']} images, {info['assets']:,} assets, "
           f"{info['gallery']} in the gallery, {info['seconds']:.1f} s")
@@ -356,6 +357,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--worst", type=int, default=4, help="gallery: more assets, those with the lowest oracle face recall (default 4)")
     p.add_argument("--seed", type=int, default=0, help="seed of the gallery's draw (default 0)")
     p.add_argument("--oracle-points", type=int, default=100_000, help="surface points per side for the gallery's Chamfer distances (default 100k)")
+    p.add_argument("--oracle", metavar="JSONL", default=None,
+                   help="per-asset figures of `lato oracle DIR --json JSONL`: recall, precision and Chamfer distributions then cover every asset")
     p.add_argument("--screenshot", metavar="PNG", default=None,
                    help="also open the report in headless Chromium, check every image decoded and no console error, "
                         "and save a full-page screenshot (needs Debian's chromium and chromium-driver); exit 1 if a check fails")

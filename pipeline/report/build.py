@@ -29,13 +29,15 @@ from pipeline.report.page import esc, num
 class ReportOptions:
     """How much the report shows: ``sample`` seeded gallery assets (``seed``), ``worst`` more by
     oracle face recall, ``top`` rows in the slowest/largest/reason tables, ``oracle_points`` surface
-    points per side for the gallery's Chamfer distances (as ``lato oracle --points``)."""
+    points per side for the gallery's Chamfer distances (as ``lato oracle --points``); ``oracle_json``:
+    the per-asset lines of ``lato oracle DIR --json PATH``, whose figures then cover every asset."""
 
     sample: int = 8
     worst: int = 4
     seed: int = 0
     top: int = 10
     oracle_points: int = 100_000
+    oracle_json: str | None = None
 
     def __post_init__(self):
         for name in ("sample", "worst", "top"):
@@ -63,13 +65,14 @@ def build_report(out_dir: str, html_path: str, options: ReportOptions = ReportOp
     start = time.perf_counter()
     assets = data.read_assets(out_dir)
     manifest = data.read_manifest(out_dir)
-    gallery = _gallery(out_dir, assets, options)
+    oracle = data.read_oracle_results(options.oracle_json, assets) if options.oracle_json else {}
+    gallery = _gallery(out_dir, assets, options, oracle)
     sections = [
         _overview(assets, manifest),
         _status(assets, options),
         _geometry(assets, manifest),
         _topology(assets),
-        _fidelity(assets, manifest, gallery),
+        _fidelity(assets, manifest, gallery, oracle),
         _extremes(assets, options),
         _gallery_section(gallery, options),
         _run(manifest, out_dir),
@@ -189,9 +192,12 @@ def _topology(assets: data.Assets) -> str:
     return page.section("Topology", body, "topology")
 
 
-def _fidelity(assets: data.Assets, manifest: dict, gallery: list[GalleryItem]) -> str:
-    """Recall/precision over every asset when the run recorded them; CD over the gallery (this report)."""
-    measured = [g.oracle for g in gallery if g.oracle]
+def _fidelity(assets: data.Assets, manifest: dict, gallery: list[GalleryItem], oracle: dict[str, dict]) -> str:
+    """Recall/precision over every asset when the run recorded them; CD over every asset of a
+    ``lato oracle --json`` file when given, else over the gallery (measured by this report)."""
+    measured = list(oracle.values()) or [g.oracle for g in gallery if g.oracle]
+    where, scope = (("lato oracle", f"all {len(measured)} assets of the <code>lato oracle --json</code> file") if oracle
+                    else ("gallery", f"the {len(measured)} gallery assets"))
     has_columns = assets.has("oracle_face_recall")
     parts = []
     if has_columns:
@@ -207,31 +213,35 @@ def _fidelity(assets: data.Assets, manifest: dict, gallery: list[GalleryItem]) -
                 "(<code>oracle_*</code> columns of assets.parquet), every asset that has them. ")
     else:
         plots = [
-            figures.histogram({"gallery": [m["face_recall"] for m in measured]}, "face recall (gallery)", "recall", unit_range=True),
-            figures.histogram({"gallery": [m["face_precision"] for m in measured]}, "face precision (gallery)", "precision", unit_range=True),
+            figures.histogram({where: [m["face_recall"] for m in measured]}, f"face recall ({where})", "recall", unit_range=True),
+            figures.histogram({where: [m["face_precision"] for m in measured]}, f"face precision ({where})", "precision", unit_range=True),
         ]
         note = ("This run's assets table has no oracle columns (a run from before fidelity-aware curation), so "
-                f"recall and precision below are measured by this report on the {len(measured)} gallery assets only. ")
-    plots.append(figures.histogram({"gallery": [m["cd_l1"] for m in measured]}, "Chamfer L1 (gallery)", "CD-L1", log=True, bins=20))
-    note += (f"Chamfer L1 needs dense sampling and is measured here on the {len(measured)} gallery assets "
-             "(as <code>lato oracle</code>; about 0.002 is the sampling floor for a unit-size mesh).")
+                f"recall and precision below cover {scope} only. ")
+    plots.append(figures.histogram({where: [m["cd_l1"] for m in measured]}, f"Chamfer L1 ({where})", "CD-L1", log=True))
+    note += (f"Chamfer L1 needs dense sampling: it covers {scope} "
+             "(as <code>lato oracle</code> measures it; about 0.002 is the sampling floor for a unit-size mesh).")
     parts.append(f'<p class="note">{note}</p>')
     parts.append('<div class="grid">' + "".join(page.img(p, "histogram") for p in plots if p is not None) + "</div>")
     effects = data.threshold_effects(assets, manifest.get("config", {}))
     if effects:
-        rows, marked = [], set()
-        for i, e in enumerate(effects):
-            if e.configured:
-                marked.add(i)
-            rows.append([f"<code>{esc(e.option)} {e.threshold:g}</code>" + (" (this run)" if e.configured else ""),
-                         f"{num(e.assets_removed)} of {num(e.assets_with_value)}",
-                         f"{100 * e.assets_removed / max(e.assets_with_value, 1):.1f}%",
-                         num(e.faces_removed), f"{100 * e.faces_removed / max(e.faces_with_value, 1):.1f}%",
-                         num(e.p10_recall_kept), num(e.p10_precision_kept)])
-        parts.append("<h3>What each filter threshold removes</h3>")
-        parts.append(page.table(["threshold", "assets removed", "share", "faces removed", "share", "p10 recall kept",
-                                 "p10 precision kept"], rows, {1, 2, 3, 4, 5, 6}, marked))
-        parts.append('<p class="note">Among the assets that have the figure; p10 = worst decile of what the threshold keeps.</p>')
+        tables = []
+        for option in dict.fromkeys(e.option for e in effects):
+            rows, marked = [], set()
+            for e in (e for e in effects if e.option == option):
+                if e.configured:
+                    marked.add(len(rows))
+                rows.append([f"<code>{e.threshold:g}</code>" + (" this run" if e.configured else ""),
+                             f"{num(e.assets_removed)} of {num(e.assets_with_value)} "
+                             f"({100 * e.assets_removed / max(e.assets_with_value, 1):.1f}%)",
+                             f"{num(e.faces_removed)} ({100 * e.faces_removed / max(e.faces_with_value, 1):.1f}%)",
+                             num(e.p10_recall_kept), num(e.p10_precision_kept)])
+            tables.append(page.table([option, "assets", "faces", "p10 recall", "p10 precision"],
+                                     rows, {1, 2, 3, 4}, marked))
+        parts.append("<h3>What each filter threshold removes (assets, faces) and keeps (worst decile)</h3>")
+        parts.append('<div class="cols3">' + "".join(f"<div>{t}</div>" for t in tables) + "</div>")
+        parts.append('<p class="note">Among the assets that have the figure; p10 recall / precision: the worst decile '
+                     "of the assets the threshold keeps. A threshold the run used is highlighted.</p>")
     else:
         parts.append('<p class="note">Filter thresholds (<code>--min-face-recall</code>, <code>--min-face-precision</code>, '
                      "<code>--max-collision-rate</code>) need the curation columns; this run has none.</p>")
@@ -259,8 +269,9 @@ def _extremes(assets: data.Assets, options: ReportOptions) -> str:
     return page.section("Slowest and largest assets", body, "extremes")
 
 
-def _gallery(out_dir: str, assets: data.Assets, options: ReportOptions) -> list[GalleryItem]:
-    """Decode, draw and measure each picked asset; a row that cannot be read is reported, not fatal."""
+def _gallery(out_dir: str, assets: data.Assets, options: ReportOptions, oracle: dict[str, dict]) -> list[GalleryItem]:
+    """Decode, draw and measure each picked asset (unless ``oracle`` has its figures already); a row
+    that cannot be read is reported, not fatal."""
     items = []
     for pick in data.gallery_picks(assets, options.sample, options.worst, options.seed):
         rec = assets.record(pick.index)
@@ -271,7 +282,7 @@ def _gallery(out_dir: str, assets: data.Assets, options: ReportOptions) -> list[
             item.png = figures.gallery_figure(arrays, int(row["base_resolution"]))
             item.shown = {"points": len(arrays["points"]), "voxels": len(arrays["vertex_voxels_0"]),
                           "resolution": int(row["base_resolution"]), "finest": int(row["n_vertex_voxels"])}
-            item.oracle = oracle_row(row, n_points=options.oracle_points)
+            item.oracle = oracle.get(rec["asset_id"]) or oracle_row(row, n_points=options.oracle_points)
         except (OSError, KeyError, ValueError) as err:
             item.error = f"{type(err).__name__}: {err}"
         items.append(item)

@@ -5,6 +5,7 @@ only; nothing here draws.
 
 from __future__ import annotations
 
+import json
 import os
 import re
 from collections import Counter
@@ -61,16 +62,29 @@ class Assets:
         return self.table.slice(int(i), 1).to_pylist()[0]
 
 
+# the columns the report shows: they must be there with the spec's types; the rest of the table is
+# not read, so runs written before a later column was added (curation, near-duplicates) still report
+USED_COLUMNS = ("asset_id", "input_index", "source", "status", "reason", "duplicate_of", "n_vertices", "n_faces",
+                "boundary_edges", "nonmanifold_edges", "n_components", "is_watertight", "is_two_manifold",
+                "is_manifold", "seconds", "n_active_voxels", "n_vertex_voxels", "n_vertex_collisions", "row_bytes",
+                "shard_file", "sample_seconds")
+
+
 def read_assets(out_dir: str) -> Assets:
-    """The assets table, schema-checked; the curation columns may be present or absent."""
+    """The assets table's ``USED_COLUMNS`` (checked against the spec: present, typed, same schema
+    version) and whichever ``CURATION_COLUMNS`` the run wrote."""
     path = os.path.join(out_dir, layout.ASSETS_FILE)
     if not os.path.exists(path):
         raise FileNotFoundError(f"{path} not found: is {out_dir!r} the --out folder of `lato normalize` or `lato shards`?")
-    table = pq.read_table(path)
-    keep = [f for f in table.schema if f.name not in CURATION_COLUMNS]
-    spec = [f for f in fmt.ASSETS_SCHEMA if f.name not in CURATION_COLUMNS]
-    fmt.check_schema(pa.schema(keep, metadata=table.schema.metadata), pa.schema(spec), path)
-    return Assets(table)
+    schema = pq.read_schema(path)
+    present = [n for n in USED_COLUMNS if n in schema.names]
+    fmt.check_schema(pa.schema([schema.field(n) for n in present], metadata=schema.metadata),
+                     pa.schema([fmt.ASSETS_SCHEMA.field(n) for n in USED_COLUMNS]), path)
+    curation = [n for n in CURATION_COLUMNS if n in schema.names]
+    for name in curation:
+        if not (pa.types.is_floating(schema.field(name).type) or pa.types.is_integer(schema.field(name).type)):
+            raise ValueError(f"{path}: column {name!r} is {schema.field(name).type}, expected a number")
+    return Assets(pq.read_table(path, columns=list(USED_COLUMNS) + curation))
 
 
 def read_manifest(out_dir: str) -> dict:
@@ -78,6 +92,31 @@ def read_manifest(out_dir: str) -> dict:
     if not os.path.exists(os.path.join(out_dir, layout.MANIFEST_FILE)):
         return {}
     return dict(load_manifest(out_dir).raw)
+
+
+ORACLE_KEYS = ("face_recall", "face_precision", "cd_l1")
+
+
+def read_oracle_results(path: str, assets: "Assets") -> dict[str, dict]:
+    """The per-asset lines of ``lato oracle DIR --json PATH``, by asset id. Raises ValueError naming
+    the line when one is not JSON, lacks a figure or names an asset this dataset does not have."""
+    known = set(assets.col("asset_id"))
+    out = {}
+    with open(path) as fh:
+        for number, line in enumerate(fh, 1):
+            if not line.strip():
+                continue
+            try:
+                record = json.loads(line)
+            except json.JSONDecodeError as err:
+                raise ValueError(f"{path}:{number}: not JSON ({err.msg}); expected the output of `lato oracle DIR --json`") from None
+            missing = [k for k in ("asset_id",) + ORACLE_KEYS if k not in record]
+            if missing:
+                raise ValueError(f"{path}:{number}: no {missing} (expected the output of `lato oracle DIR --json`)")
+            if record["asset_id"] not in known:
+                raise ValueError(f"{path}:{number}: asset {record['asset_id']!r} is not in this dataset (another run's oracle?)")
+            out[record["asset_id"]] = record
+    return out
 
 
 # ---------------------------------------------------------------------------------------------

@@ -42,6 +42,9 @@ figcaption .tag { display:inline-block; font-size:11px; padding:0 6px; border-ra
 figcaption .tag.worst { background:#fee2e2; color:#991b1b; }
 .error { color:#b91c1c; }
 .cols2 { display:grid; grid-template-columns:1fr 1fr; gap:16px; }
+.cols3 { display:grid; grid-template-columns:repeat(auto-fill,minmax(560px,1fr)); gap:12px 20px; }
+.cols3 table { font-size:12px; }
+.cols3 th, .cols3 td { padding:3px 6px; }
 @media (max-width: 900px) { .split, .cols2 { grid-template-columns:1fr; } }
 """
 

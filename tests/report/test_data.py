@@ -79,14 +79,19 @@ def test_gallery_picks_are_seeded_and_add_the_worst_recall():
     assert [p.why for p in gallery_picks(no_recall, 5, 3, seed=1)] == ["sample"] * 5
 
 
-def test_reader_takes_curation_columns_or_none_but_rejects_other_drift(tmp_path):
+def test_reader_takes_runs_with_or_without_later_columns_but_not_without_what_it_shows(tmp_path):
     table = _table(_rows(4), [1.0] * 4, [1.0] * 4)
     pq.write_table(table, tmp_path / "assets.parquet")
     assert read_assets(str(tmp_path)).has("oracle_face_recall")
-    pq.write_table(table.drop_columns(["oracle_face_recall", "oracle_face_precision"]), tmp_path / "assets.parquet")
+    older = table.drop_columns(["oracle_face_recall", "oracle_face_precision", "surface_area"])
+    pq.write_table(older, tmp_path / "assets.parquet")
     assert not read_assets(str(tmp_path)).has("oracle_face_recall")
     pq.write_table(table.drop_columns(["n_faces"]), tmp_path / "assets.parquet")
     with pytest.raises(ValueError, match=r"missing \['n_faces'\]"):
+        read_assets(str(tmp_path))
+    wrong = table.set_column(table.column_names.index("n_faces"), "n_faces", pa.array(["many"] * 4))
+    pq.write_table(wrong, tmp_path / "assets.parquet")
+    with pytest.raises(ValueError, match=r"wrong type \['n_faces'\]"):
         read_assets(str(tmp_path))
     with pytest.raises(FileNotFoundError, match="lato shards"):
         read_assets(str(tmp_path / "nope"))

@@ -120,7 +120,8 @@ def test_with_curation_columns_thresholds_count_what_they_remove(run, tmp_path):
     table = pq.read_table(cur / "assets.parquet")
     recall = [v for v in table.column("oracle_face_recall").to_pylist() if v is not None]
     removed = sum(v < 0.999 for v in recall)
-    assert f"--min-face-recall 0.999</code></td><td class=\"n\">{removed} of {len(recall)}<" in doc
+    assert f"<th>--min-face-recall</th>" in doc
+    assert f'<td><code>0.999</code></td><td class="n">{removed} of {len(recall)} (' in doc
 
 
 def test_cli_writes_the_report_and_names_a_bad_folder(run, tmp_path, capsys):
