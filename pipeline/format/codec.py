@@ -117,9 +117,16 @@ def decode_row(row: dict) -> dict[str, np.ndarray]:
     """Every array of a stored shard row (the keys of ``lato show`` / ``process_asset``).
 
     Raises ``rowcheck.CorruptRow`` (a ValueError naming the column) for a corrupt row."""
-    from pipeline.format.rowcheck import check_shard_row
+    from pipeline.format.rowcheck import CorruptRow, check_shard_row
 
     check_shard_row(row)  # before any numba kernel indexes with the row's numbers
+    try:
+        return _decode_checked(row)
+    except ValueError as err:  # consistent blobs that still do not decode (e.g. samples on a collapsed face)
+        raise CorruptRow(f"row of asset {row.get('asset_id')!r} does not decode: {err}") from None
+
+
+def _decode_checked(row: dict) -> dict[str, np.ndarray]:
     vertices, faces = fmt.decode_mesh_row(row)
     samples = vdf.SurfaceSamples.decode({"counts": row["sample_counts"], "bary": row["sample_bary"],
                                          "edge_counts": row["edge_sample_counts"], "edge_t": row["edge_sample_t"]})

@@ -194,8 +194,13 @@ def _ply_header(data: bytes) -> tuple[str, list, int]:
         if t[0] == "format":
             order = {"binary_little_endian": "<", "binary_big_endian": ">"}.get(t[1] if len(t) > 1 else "", "ascii")
         elif t[0] == "element" and len(t) == 3:
-            elements.append((t[1], int(t[2]), []))
+            try:
+                elements.append((t[1], int(t[2]), []))
+            except ValueError:
+                raise AssetError(f"PLY header: bad element line {line!r}") from None
         elif t[0] == "property" and elements:
+            if len(t) > 2 and t[-1] in {name for name, _ in elements[-1][2]}:
+                raise AssetError(f"PLY header: element {elements[-1][0]!r} repeats property {t[-1]!r}")
             try:
                 if t[1] == "list":
                     elements[-1][2].append((t[4], (_PLY_TYPES[t[2]], _PLY_TYPES[t[3]])))

@@ -1,0 +1,31 @@
+"""Inputs the fuzzers (fuzz/, `make fuzz`) found that ended in an exception other than the named
+error; each now fails cleanly."""
+
+import numpy as np
+import pytest
+
+from pipeline.errors import AssetError
+from pipeline.format import codec
+from pipeline.format.rowcheck import CorruptRow
+from pipeline.io.load import load_bytes
+
+
+def test_ply_header_repeating_a_property(tmp_path):
+    # fuzz_ply: "ValueError: field 'y' occurs more than once" from the mixed-polygon PLY check
+    data = (b"ply\nformat binary_little_endian 1.0\nelement vertex 3\nproperty float y\nproperty float y\n"
+            b"property float z\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n" + b"\0" * 40)
+    with pytest.raises(AssetError):
+        load_bytes(data, str(tmp_path / "x.ply"), max_bytes=1 << 20)
+
+
+def test_row_whose_edge_samples_sit_on_collapsed_faces():
+    # fuzz_row: a changed vertex collapses every face of a sampled edge: "ValueError: an edge
+    # without a positive-area face was requested" from inside the feature kernels
+    v = np.array([[-0.5, -0.5, -0.5], [0.5, -0.5, -0.5], [-0.5, 0.5, -0.5], [-0.5, -0.5, 0.5]], np.float32)
+    f = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]], np.int32)
+    row = codec.sample_row("fuzz", v, f, [0, 0, 0], 1.0, codec.SampleConfig(n_points=64, edge_fraction=0.25,
+                                                                           base_resolution=8, levels=1))
+    v[3] = v[0]
+    row["vertices"] = v.tobytes()
+    with pytest.raises(CorruptRow, match="does not decode"):
+        codec.decode_row(row)
