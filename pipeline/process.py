@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+from typing import Callable
 
 import numpy as np
 
@@ -24,7 +25,7 @@ def process_asset(source, *, n_points: int = vdf.DEFAULT_N_POINTS, seed: int = 0
     config = SampleConfig(n_points=n_points, seed=seed, base_resolution=base_resolution, levels=levels,
                           edge_fraction=edge_fraction, edge_voxels=edge_voxels)
     vertices, faces, default_id = _load_source(source)
-    asset_id = default_id if asset_id is None else asset_id
+    asset_id = default_id() if asset_id is None else asset_id
     c = compute(vertices, faces, asset_id, config, features=True)
     out = {"vertices": vertices, "faces": faces}
     out.update(feature_arrays(c["features"]))
@@ -37,7 +38,8 @@ def process_asset(source, *, n_points: int = vdf.DEFAULT_N_POINTS, seed: int = 0
     return out
 
 
-def _load_source(source) -> tuple[np.ndarray, np.ndarray, str]:
+def _load_source(source) -> tuple[np.ndarray, np.ndarray, Callable[[], str]]:
+    """(vertices (N, 3) float32, faces (M, 3) int32, the default asset id, computed only when asked)."""
     if isinstance(source, (str, os.PathLike)):
         from pipeline.geometry.clean import clean_and_normalize
         from pipeline.format.layout import file_digest
@@ -45,7 +47,7 @@ def _load_source(source) -> tuple[np.ndarray, np.ndarray, str]:
 
         raw = load_asset(os.fspath(source), max_bytes=1 << 40)
         mesh = clean_and_normalize(raw.vertices, raw.faces)
-        return mesh.vertices, mesh.faces, file_digest(os.fspath(source))[:32]
+        return mesh.vertices, mesh.faces, lambda: file_digest(os.fspath(source))[:32]
     vertices, faces = source
     v = np.ascontiguousarray(vertices, dtype=np.float32).reshape(-1, 3)
     f = np.ascontiguousarray(faces, dtype=np.int32).reshape(-1, 3)
@@ -53,4 +55,4 @@ def _load_source(source) -> tuple[np.ndarray, np.ndarray, str]:
         raise ValueError("faces index vertices out of range")
     if len(v) and (v.min() < -0.5 or v.max() > 0.5):
         raise ValueError("vertices must lie in [-0.5, 0.5]^3 (normalize first, or pass a file path)")
-    return v, f, hashlib.sha256(v.tobytes() + f.tobytes()).hexdigest()[:32]
+    return v, f, lambda: hashlib.sha256(v.tobytes() + f.tobytes()).hexdigest()[:32]

@@ -75,22 +75,38 @@ def keys_to_coords(keys: np.ndarray, resolution: int) -> np.ndarray:
     return np.stack([xy // resolution, xy % resolution, z], axis=1).astype(np.int32)
 
 
+def _grid_coords(grid: np.ndarray) -> np.ndarray:
+    """(A, 3) int32 coordinates of the true cells of a dense (res, res, res) bool grid, lexicographic."""
+    flat = grid.reshape(-1)
+    n8 = flat.shape[0] // 8 * 8
+    return _scan_grid(flat, flat[:n8].view(np.uint64), grid.shape[1], grid.shape[2])
+
+
 @numba.njit(cache=True, nogil=True)
-def _grid_coords(grid):
-    """(A, 3) int32 coordinates of the true cells of a dense (res, res, res) grid, lexicographic."""
-    flat = grid.ravel()
+def _scan_grid(flat, words, r1, r2):
+    """True cells of a flat bool grid; all-false 8-byte words (most of a sparse grid) are skipped."""
     n = 0
-    for t in range(flat.shape[0]):
+    for w in range(words.shape[0]):
+        if words[w]:
+            for t in range(8 * w, 8 * w + 8):
+                n += flat[t]
+    for t in range(8 * words.shape[0], flat.shape[0]):
         n += flat[t]
     out = np.empty((n, 3), np.int32)
-    r1, r2 = grid.shape[1], grid.shape[2]
     k = 0
-    for t in range(flat.shape[0]):
-        if flat[t]:
-            out[k, 0] = t // (r1 * r2)
-            out[k, 1] = (t // r2) % r1
-            out[k, 2] = t % r2
-            k += 1
+    for w in range(words.shape[0] + 1):
+        if w < words.shape[0]:
+            if not words[w]:
+                continue
+            t0, t1 = 8 * w, 8 * w + 8
+        else:
+            t0, t1 = 8 * words.shape[0], flat.shape[0]
+        for t in range(t0, t1):
+            if flat[t]:
+                out[k, 0] = t // (r1 * r2)
+                out[k, 1] = (t // r2) % r1
+                out[k, 2] = t % r2
+                k += 1
     return out
 
 
@@ -402,12 +418,24 @@ def _clampi(x, lo, hi):
     return lo if x < lo else (hi if x > hi else x)
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _candidate_range(a, b, c, rs, res):
+    """Indices ceil(min) - 1 .. floor(max), clipped to the grid, of the voxels whose closed boxes meet
+    [min, max] of one coordinate of a triangle's corners in grid units ``(x + 0.5) * rs`` (float64)."""
+    ga = (np.float64(a) + 0.5) * rs
+    gb = (np.float64(b) + 0.5) * rs
+    gc = (np.float64(c) + 0.5) * rs
+    lo = _clampi(np.int64(np.ceil(min(ga, gb, gc))) - 1, 0, res - 1)
+    hi = _clampi(np.int64(np.floor(max(ga, gb, gc))), 0, res - 1)
+    return lo, hi
+
+
 @numba.njit(cache=True, nogil=True)
-def _all_marked(grid, lo, hi):
-    """Every voxel of the index box lo..hi (inclusive) is already marked."""
-    for x in range(lo[0], hi[0] + 1):
-        for y in range(lo[1], hi[1] + 1):
-            for z in range(lo[2], hi[2] + 1):
+def _box_marked(grid, x0, x1, y0, y1, z0, z1):
+    """Every voxel of the index box x0..x1, y0..y1, z0..z1 (inclusive) is already marked."""
+    for x in range(x0, x1 + 1):
+        for y in range(y0, y1 + 1):
+            for z in range(z0, z1 + 1):
                 if not grid[x, y, z]:
                     return False
     return True
@@ -430,19 +458,20 @@ def _mark_triangles(vertices, faces, res, grid):
     cell = np.zeros(3, np.int64)
     rs = np.float64(res)
     for f in range(faces.shape[0]):
+        i, j, k = faces[f, 0], faces[f, 1], faces[f, 2]
+        x0, x1 = _candidate_range(vertices[i, 0], vertices[j, 0], vertices[k, 0], rs, res)
+        y0, y1 = _candidate_range(vertices[i, 1], vertices[j, 1], vertices[k, 1], rs, res)
+        z0, z1 = _candidate_range(vertices[i, 2], vertices[j, 2], vertices[k, 2], rs, res)
+        if x0 == x1 and y0 == y1 and z0 == z1:  # one candidate: the vertices' voxel
+            grid[x0, y0, z0] = True
+            continue
+        if _box_marked(grid, x0, x1, y0, y1, z0, z1):
+            continue
+        lo[0], lo[1], lo[2] = x0, y0, z0
+        hi[0], hi[1], hi[2] = x1, y1, z1
         for c in range(3):
             for d in range(3):
                 t[c, d] = (np.float64(vertices[faces[f, c], d]) + 0.5) * rs
-        for d in range(3):
-            mn = min(t[0, d], t[1, d], t[2, d])
-            mx = max(t[0, d], t[1, d], t[2, d])
-            lo[d] = _clampi(np.int64(np.ceil(mn)) - 1, 0, res - 1)
-            hi[d] = _clampi(np.int64(np.floor(mx)), 0, res - 1)
-        if lo[0] == hi[0] and lo[1] == hi[1] and lo[2] == hi[2]:  # one candidate: the vertices' voxel
-            grid[hi[0], hi[1], hi[2]] = True
-            continue
-        if _all_marked(grid, lo, hi):
-            continue
         ux, uy, uz = t[1, 0] - t[0, 0], t[1, 1] - t[0, 1], t[1, 2] - t[0, 2]
         vx, vy, vz = t[2, 0] - t[0, 0], t[2, 1] - t[0, 1], t[2, 2] - t[0, 2]
         n0 = uy * vz - uz * vy
