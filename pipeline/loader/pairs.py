@@ -52,11 +52,7 @@ def _knn_keys(coords: np.ndarray, ekeys: np.ndarray, n_knn: int, rng: np.random.
     q = np.ascontiguousarray(coords, dtype=np.int64)
     order = np.argsort(_morton(q), kind="stable")
     nbr = _window_nearest(q, order, pool, 2 * pool)
-    src = np.broadcast_to(np.arange(n, dtype=np.int64)[:, None], nbr.shape)
-    keys = _keys(src, nbr, n)
-    is_edge = _member(keys, ekeys)
-    score = rng.random(keys.shape)
-    return _pick(keys, score, is_edge, n_knn)
+    return _pick(nbr, rng.random(nbr.shape), ekeys, n_knn)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -116,16 +112,31 @@ def _window_nearest(q, order, pool, window):
 
 
 @numba.njit(cache=True, nogil=True)
-def _pick(keys, score, is_edge, k):
-    """Per row, the ``k`` keys of lowest score that are not edges (all of them when fewer)."""
-    n, m = keys.shape
+def _is_edge(ekeys, key):
+    """Binary search of ``key`` in the sorted ``ekeys``."""
+    lo, hi = 0, ekeys.shape[0]
+    while lo < hi:
+        mid = (lo + hi) >> 1
+        if ekeys[mid] < key:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo < ekeys.shape[0] and ekeys[lo] == key
+
+
+@numba.njit(cache=True, nogil=True)
+def _pick(nbr, score, ekeys, k):
+    """Per vertex i, the pair keys of the ``k`` neighbours nbr[i] of lowest score that are not
+    edges (all of them when fewer)."""
+    n, m = nbr.shape
     out = np.empty(n * k, np.int64)
     taken = 0
     sel = np.empty(k, np.int64)
     for i in range(n):
         c = 0
         for j in range(m):  # insertion into the k best so far
-            if is_edge[i, j]:
+            a, b = min(i, nbr[i, j]), max(i, nbr[i, j])
+            if _is_edge(ekeys, a * n + b):
                 continue
             s = score[i, j]
             if c < k:
@@ -140,14 +151,8 @@ def _pick(keys, score, is_edge, k):
                 t -= 1
             sel[t] = j
         for t in range(c):
-            out[taken] = keys[i, sel[t]]
+            a, b = min(i, nbr[i, sel[t]]), max(i, nbr[i, sel[t]])
+            out[taken] = a * n + b
             taken += 1
     return out[:taken]
 
-
-def _member(keys: np.ndarray, sorted_keys: np.ndarray) -> np.ndarray:
-    """keys (any shape) in ``sorted_keys`` (ascending)."""
-    if not len(sorted_keys):
-        return np.zeros(keys.shape, bool)
-    pos = np.minimum(np.searchsorted(sorted_keys, keys), len(sorted_keys) - 1)
-    return sorted_keys[pos] == keys

@@ -272,3 +272,17 @@ def test_collate_sparse(run_dir):
         e = b["edges"][b["edges_offsets"][i]:b["edges_offsets"][i + 1]]
         assert np.array_equal(top[e][..., 1:].numpy(), it["vertex_voxels_2"][it["edges"]])
     assert b["features"].shape == (600, 15) and b["n_vertices"].tolist() == [it["n_vertices"] for it in items]
+
+
+def test_memory_is_bounded_by_the_block(run_dir):
+    """One row group per block and no window: a consumer never holds more than one row group's rows."""
+    ds = StreamingMeshDataset(run_dir, seed=1, block_row_groups=1, shuffle_window=0, **FAST)
+    assert len(list(ds)) == 14 and 1 <= ds.stats["max_rows_held"] <= 4
+    wide = StreamingMeshDataset(run_dir, seed=1, block_row_groups=8, shuffle_window=16, **FAST)
+    list(wide)
+    assert wide.stats["max_rows_held"] <= 4 * 8 + 16
+
+
+def test_resample_reads_no_stored_samples(run_dir):
+    ds = StreamingMeshDataset(run_dir, resample=True, points_per_asset=64, **FAST)
+    assert "sample_bary" not in ds.options.columns() and "sample_bary" in StreamingMeshDataset(run_dir).options.columns()

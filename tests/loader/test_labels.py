@@ -83,3 +83,22 @@ def test_augment_recomputes_exact_labels(run_dir):
         assert np.array_equal(it["edges"], direct["topology"].edges)
         act = labels.active_voxels(it["vertices"], it["faces"], it["points"], 16)
         assert np.array_equal(it["active_voxels"], act)
+
+
+def test_nosamples_shards_hold_mesh_and_labels_only(run_dir, nosamples_dir):
+    import pyarrow.parquet as pq
+
+    from pipeline.format.codec import decode_row
+
+    rows = [r for p in sorted((nosamples_dir / "shards").glob("*.parquet")) for r in pq.read_table(p).to_pylist()]
+    full = {r["asset_id"]: r for p in sorted((run_dir / "shards").glob("*.parquet")) for r in pq.read_table(p).to_pylist()}
+    assert len(rows) == len(full)
+    for r in rows:
+        assert r["n_points"] == 0 and len(r["sample_bary"]) == 0
+        ref = full[r["asset_id"]]
+        assert r["vertices"] == ref["vertices"] and r["edges"] == ref["edges"] and r["vertex_voxels"] == ref["vertex_voxels"]
+        got = decode_row(r)
+        surface = labels.active_voxels(got["vertices"], got["faces"], None, RES)
+        assert np.array_equal(got["active_voxels"], surface) and got["features"].shape == (0, 15)
+    ns, fs = (sum(p.stat().st_size for p in (d / "shards").glob("*.parquet")) for d in (nosamples_dir, run_dir))
+    assert ns < fs
