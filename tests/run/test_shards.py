@@ -134,7 +134,7 @@ def test_oracle_reports_every_asset(built, tmp_path):
     for r in lines:
         for key in ("asset_id", "face_recall", "face_precision", "collision_rate", "cd_l1", "cd_l2", "hd", "nc"):
             assert key in r
-        assert 0.8 <= r["face_recall"] <= 1 and 0 <= r["face_precision"] <= 1 and 0 < r["nc"] <= 1
+        assert r["face_recall"] >= 0.8 and r["face_precision"] >= 0.95 and r["nc"] > 0.8
         assert r["cd_l1"] < 0.02 and r["hd"] < 0.1  # the finest voxel is 1/1024
 
 
