@@ -17,7 +17,7 @@ import pytest
 
 from conftest import SAMPLE_MANIFEST
 from pipeline.cli import main
-from pipeline.eval.oracle import oracle_row
+from pipeline.eval.oracle import oracle_row, run_oracle
 from pipeline.format import layout
 from pipeline.report import ReportOptions, build_report
 from pipeline.report.browser import check_page, find_browser
@@ -122,6 +122,24 @@ def test_with_curation_columns_thresholds_count_what_they_remove(run, tmp_path):
     removed = sum(v < 0.999 for v in recall)
     assert f"<th>--min-face-recall</th>" in doc
     assert f'<td><code>0.999</code></td><td class="n">{removed} of {len(recall)} (' in doc
+
+
+def test_oracle_json_covers_every_asset_and_a_bad_line_is_named(run, tmp_path):
+    lines = tmp_path / "oracle.jsonl"
+    results, _ = run_oracle(str(run), str(lines), n_points=2_000)
+    doc_path = tmp_path / "o.html"
+    build_report(str(run), str(doc_path), ReportOptions(sample=2, worst=0, oracle_json=str(lines)))
+    doc = doc_path.read_text()
+    assert f"covers all {len(results)} assets of the <code>lato oracle --json</code> file" in doc
+    by_id = {r["asset_id"]: r for r in results}
+    figures = re.findall(r"<figure>.*?</figure>", doc, flags=re.S)
+    assert len(figures) == 2
+    for fig in figures:  # each gallery asset shows the file's figures (not measured again)
+        asset = re.search(r"<figcaption><span[^>]*>sample</span><code>([^<]+)</code>", fig).group(1)
+        assert f"CD-L1 {by_id[asset]['cd_l1']:.3g}" in fig
+    lines.write_text(lines.read_text() + '{"asset_id": "not-in-this-run", "face_recall": 1, "face_precision": 1, "cd_l1": 0}\n')
+    with pytest.raises(ValueError, match=rf"oracle.jsonl:{len(results) + 1}: asset 'not-in-this-run' is not in this dataset"):
+        build_report(str(run), str(doc_path), ReportOptions(sample=0, worst=0, oracle_json=str(lines)))
 
 
 def test_cli_writes_the_report_and_names_a_bad_folder(run, tmp_path, capsys):
