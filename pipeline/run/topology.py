@@ -9,16 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-
-def edge_face_counts(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Unique undirected edges (E, 2) int64 (i < j) and how many faces use each (E,) int64."""
-    e = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1).astype(np.int64)
-    key = e[:, 0] * (int(faces.max()) + 1) + e[:, 1]
-    order = np.argsort(key, kind="stable")
-    sorted_key = key[order]
-    starts = np.flatnonzero(np.r_[True, sorted_key[1:] != sorted_key[:-1]])
-    counts = np.diff(np.r_[starts, len(key)])
-    return e[order[starts]], counts
+from pipeline.geometry.mesh import edge_face_counts
 
 
 def topology_stats(vertices: np.ndarray, faces: np.ndarray) -> dict:
