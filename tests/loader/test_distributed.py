@@ -4,6 +4,7 @@ torch.distributed, train a DDP model in step, split the epoch exactly, and agree
 import json
 import socket
 
+import pytest
 import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
@@ -39,6 +40,7 @@ def _worker(rank, world, port, run, out):
         dist.destroy_process_group()
 
 
+@pytest.mark.slow  # two spawned interpreters importing torch: about a minute on a loaded 2-core machine
 def test_gloo_two_processes(run_dir, tmp_path):
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
