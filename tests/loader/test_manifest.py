@@ -1,0 +1,42 @@
+"""pipeline.format.manifest: the one manifest reader (loader, verify, report)."""
+
+import json
+
+import pytest
+
+from loader_fixtures import run_dir  # noqa: F401 (fixture)
+from pipeline.format.manifest import FileEntry, ManifestError, load_manifest, parse_manifest
+
+
+def test_load_from_folder_file_and_file_url(run_dir):
+    a = load_manifest(run_dir)
+    b = load_manifest(run_dir / "manifest.json")
+    c = load_manifest(f"file://{run_dir / 'manifest.json'}")
+    assert a.shards == b.shards == c.shards and a.root == str(run_dir)
+    raw = json.loads((run_dir / "manifest.json").read_text())
+    assert [e.path for e in a.shards] == [e["path"] for e in raw["files"]["shards"]]
+    e = a.shards[0]
+    assert isinstance(e, FileEntry) and e.rows > 0 and e.row_groups > 0 and len(e.sha256) == 64
+    assert (run_dir / e.path).stat().st_size == e.bytes and a.url(e) == str(run_dir / e.path)
+    assert a.sample_config["n_points"] == 3000 and not a.is_remote and a.meshes
+
+
+def test_bad_manifests_are_named(tmp_path):
+    with pytest.raises(ManifestError, match="manifest not found"):
+        load_manifest(tmp_path)
+    (tmp_path / "manifest.json").write_text("{not json")
+    with pytest.raises(ManifestError, match="not valid JSON"):
+        load_manifest(tmp_path)
+    with pytest.raises(ManifestError, match="not a lato-dataset manifest"):
+        parse_manifest({"format": "mds"}, "x.json")
+    with pytest.raises(ManifestError, match="schema_version 2 is not one this code reads"):
+        parse_manifest({"format": "lato-dataset", "schema_version": 2}, "x.json")
+    with pytest.raises(ManifestError, match="bad file entry"):
+        parse_manifest({"format": "lato-dataset", "schema_version": 1, "files": {"shards": [{"path": "a"}]}}, "x.json")
+
+
+def test_remote_urls_join_posix_paths():
+    m = parse_manifest({"format": "lato-dataset", "schema_version": 1,
+                        "files": {"shards": [{"path": "shards/s.parquet", "rows": 1, "row_groups": 1, "bytes": 1,
+                                              "sha256": "0" * 64}]}}, "s3://b/run/manifest.json")
+    assert m.is_remote and m.url(m.shards[0]) == "s3://b/run/shards/s.parquet"
