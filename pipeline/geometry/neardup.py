@@ -2,10 +2,10 @@
 format, a uniform scale or translation, noise below the finest voxel).
 
 Normalization (bounding-box centre to the origin, largest extent to 1) already removes a uniform
-scale and translation, and cleaning welds bit-identical positions, so a re-export keeps the cleaned
-vertex and face counts. Hence:
+scale and translation, and a re-export keeps the cleaned face count (the vertex count may change:
+noise added to the copies of a seam vertex stops them being welded). Hence:
 
-* ``group_key(n_vertices, n_faces)``: the key a run groups on (a Dask ``groupby`` on two columns of
+* ``group_key(n_faces)``: the key a run groups on (a Dask ``groupby`` on one column of
   ``assets.parquet``; no all-pairs comparison across the corpus);
 * within a group, assets are sorted by ``descriptor`` (the three sorted bounding-box extents of the
   normalized mesh) and only neighbours whose descriptors differ by at most ``tolerance`` are compared;
@@ -15,7 +15,7 @@ vertex and face counts. Hence:
 
 Cost: no extra work per asset at normalize time; per compared pair one k-d tree per mesh,
 O((N + M) log (N + M)). Not caught: a remesh, decimation or retriangulation (the counts change), a
-mirror or rotation, noise larger than ``tolerance``.
+mirror or rotation, noise larger than ``tolerance``, a copy that lost or gained faces.
 """
 
 from __future__ import annotations
@@ -29,9 +29,9 @@ DEFAULT_TOLERANCE = 4.0 / 1024  # 4 finest voxels at the default 1024^3 (normali
 MIN_SIMILARITY = 0.99
 
 
-def group_key(n_vertices: int, n_faces: int) -> str:
-    """The groupable key of a cleaned mesh."""
-    return f"v{int(n_vertices)}f{int(n_faces)}"
+def group_key(n_faces: int) -> str:
+    """The groupable key of a cleaned mesh of ``n_faces`` faces."""
+    return f"f{int(n_faces)}"
 
 
 def descriptor(vertices: np.ndarray) -> np.ndarray:

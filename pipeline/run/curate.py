@@ -166,7 +166,7 @@ def near_duplicate_groups(records: list[dict]) -> dict[str, list[dict]]:
     groups: dict[str, list[dict]] = {}
     for r in sorted(records, key=lambda r: r["input_index"]):
         if r["status"] == AssetStatus.OK and r.get("n_faces"):
-            groups.setdefault(group_key(r["n_vertices"], r["n_faces"]), []).append(r)
+            groups.setdefault(group_key(r["n_faces"]), []).append(r)
     return {k: g for k, g in groups.items() if len(g) > 1}
 
 
@@ -187,4 +187,19 @@ def mark_near_duplicates(records: list[dict], load_mesh) -> int:
             rec["status"], rec["duplicate_of"], rec["similarity"] = AssetStatus.DUPLICATE, orig["asset_id"], s
             rec["reason"] = f"near-duplicate (similarity {s:.4f}) of {orig['asset_id']} ({orig['source']})"
             n += 1
+    _point_at_firsts(records)
     return n
+
+
+def _point_at_firsts(records: list[dict]) -> None:
+    """An exact copy of an asset that is itself a near-duplicate points at that asset's first."""
+    by_id = {r["asset_id"]: r for r in records if r["status"] != AssetStatus.DUPLICATE}
+    dups = {r["asset_id"]: r for r in records if r["status"] == AssetStatus.DUPLICATE}
+    for r in dups.values():
+        first, seen = r.get("duplicate_of"), set()
+        while first in dups and first not in by_id and first not in seen:
+            seen.add(first)
+            first = dups[first].get("duplicate_of")
+        if first != r.get("duplicate_of") and first:
+            r["reason"] += f"; first copy {first}"
+            r["duplicate_of"] = first
