@@ -32,6 +32,12 @@ class LocalExecutor:
         for item in items:
             yield item, fn(item, *args)
 
+    def map_dynamic(self, fn: Callable, next_item: Callable[[], Any], *args, key: Callable = str) -> Iterator[tuple[Any, Any]]:
+        """Like ``map_unordered`` over items that appear while results arrive: ``next_item()``
+        returns the next item or None (nothing to submit now); it is asked again after each result."""
+        while (item := next_item()) is not None:
+            yield item, fn(item, *args)
+
     def close(self) -> None:
         pass
 
@@ -95,6 +101,38 @@ class DaskExecutor:
             fut.release()
             submit_next()
             yield item, result
+
+    def map_dynamic(self, fn: Callable, next_item: Callable[[], Any], *args, key: Callable = str) -> Iterator[tuple[Any, Any]]:
+        """``map_unordered`` over items that appear while results arrive: ``next_item()`` returns
+        the next item or None (nothing now); it is asked again after the consumer saw each result,
+        and the run ends when nothing is in flight and it returns None."""
+        from distributed import as_completed
+        from distributed.scheduler import KilledWorker
+
+        futures: dict = {}
+        done = as_completed()
+        limit = self.window * max(self.n_workers, 1)
+
+        def fill() -> None:
+            while len(futures) < limit:
+                item = next_item()
+                if item is None:
+                    return
+                fut = self.client.submit(fn, item, *args, key=f"{fn.__name__}-{key(item)}", pure=False, retries=0)
+                futures[fut.key] = item
+                done.add(fut)
+
+        fill()
+        while futures:
+            fut = next(done)
+            item = futures.pop(fut.key)
+            try:
+                result = fut.result()
+            except KilledWorker as err:
+                result = TaskDied(f"worker process died while processing it, {_allowed_failures()} times in a row ({type(err).__name__})")
+            fut.release()
+            yield item, result
+            fill()
 
     def close(self) -> None:
         self.client.close()

@@ -200,8 +200,13 @@ def run(inputs: list[str], out_dir: str, config: RunConfig, executor=None, *, re
     banned = {r.work_key: rule for r in distinct if (rule := licence_rule(r.license, config.curation))}
     todo = [r for r in distinct if r.work_key not in banned and _needs_run(norm_stage, r.work_key, retry_failed)]
     ran = {"normalize tasks run": len(todo)}
-    _run_stage(executor, normalize_task, todo, lambda r: r.work_key, norm_stage, (norm_stage, config.normalize),
-               lambda r, reason: _died_record(r, reason), "normalize", progress)
+    sampled_early: set[str] = set()
+    if config.sample is not None and not config.curation.near_duplicates:
+        sampled_early = _normalize_then_sample(executor, distinct, todo, banned, norm_stage, out_dir, config,
+                                               retry_failed, progress)
+    else:
+        _run_stage(executor, normalize_task, todo, lambda r: r.work_key, norm_stage, (norm_stage, config.normalize),
+                   lambda r, reason: _died_record(r, reason), "normalize", progress)
     records = [{**{k: getattr(r, k) for k in REF_FIELDS}, **(norm_stage.record(r.work_key) if r.work_key not in banned
                else {"status": AssetStatus.FILTERED, "reason": banned[r.work_key]})} for r in refs]
     for r, ref in zip(records, refs):
@@ -218,7 +223,7 @@ def run(inputs: list[str], out_dir: str, config: RunConfig, executor=None, *, re
 
     if config.sample is not None:
         files["shards"], ran["sample tasks run"] = _run_sample(executor, records, norm_stage, out_dir, config,
-                                                               retry_failed, progress)
+                                                               retry_failed, progress, sampled_early)
 
     _write_assets(out_dir, records)
     manifest = _manifest(records, files, config)
@@ -264,6 +269,77 @@ def _run_stage(executor, fn, items, key_of, stage: StageDir, args: tuple, died, 
         batches = retry
 
 
+def stage_job(job: tuple, norm_args: tuple, sample_args: tuple) -> list[dict]:
+    """Worker side of an overlapped run: ("normalize", batch) or ("sample", batch)."""
+    return normalize_task(job[1], *norm_args) if job[0] == "normalize" else sample_task(job[1], *sample_args)
+
+
+def _normalize_then_sample(executor, distinct, todo, banned, norm_stage, out_dir, config: RunConfig, retry_failed,
+                           progress) -> set[str]:
+    """Normalize ``todo`` and sample each asset as soon as its status is final, on one task queue.
+
+    An asset's duplicate status depends only on the assets before it in input order, so once
+    every earlier input is normalized it is known: the asset is queued for sampling then, while
+    later assets still normalize (no barrier between the stages, no worker idle at the tail of
+    normalize). Returns the asset ids sampled here; the sample phase does the rest (none, unless a
+    curation rule needs the whole run first).
+    """
+    from collections import deque
+
+    sample_stage = StageDir(out_dir, "sample", config.sample_key(), fmt.SHARD_SCHEMA)
+    sample_stage.load()
+    size = batch_size(len(todo), getattr(executor, "n_workers", 1))
+    jobs = deque(("normalize", todo[i:i + size]) for i in range(0, len(todo), size))
+    state = {"prefix": 0}
+    seen_ids, seen_geometry, sampled = set(), set(), set()
+
+    def advance() -> None:
+        while state["prefix"] < len(distinct):
+            key = distinct[state["prefix"]].work_key
+            if key not in banned and not norm_stage.done(key):
+                return
+            state["prefix"] += 1
+            if key in banned:
+                continue
+            rec = norm_stage.record(key)
+            aid, geometry = rec["asset_id"], rec.get("geometry_hash")
+            if aid in seen_ids:
+                continue
+            seen_ids.add(aid)
+            if rec["status"] != AssetStatus.OK or not geometry or geometry in seen_geometry:
+                continue
+            seen_geometry.add(geometry)
+            if aid not in sampled and _needs_run(sample_stage, aid, retry_failed):
+                sampled.add(aid)
+                jobs.append(("sample", [(aid, norm_stage.location(key))]))
+
+    advance()
+    norm_args = (norm_stage, config.normalize)
+    sample_args = (norm_stage, sample_stage, config.sample, config.normalize)
+    total = len(todo)
+    with tqdm(total=total, desc="normalize + sample", unit="task", dynamic_ncols=True, disable=not progress) as bar:
+        for job, result in executor.map_dynamic(stage_job, lambda: jobs.popleft() if jobs else None, norm_args,
+                                                sample_args, key=lambda j: j[0][0] + name_hash(repr(j[1]))):
+            kind, batch = job
+            stage = norm_stage if kind == "normalize" else sample_stage
+            if not isinstance(result, TaskDied):
+                stage.append(result)
+            elif len(batch) > 1:
+                jobs.extend((kind, [item]) for item in batch)
+                continue
+            elif kind == "normalize":
+                stage.append([{"k": batch[0].work_key, "r": _died_record(batch[0], result.reason)}])
+            else:
+                stage.append([{"k": batch[0][0], "r": {"status": AssetStatus.FAILED, "reason": f"sample stage: {result.reason}"}}])
+            if kind == "normalize":
+                bar.update(len(batch))
+                advance()
+            else:
+                bar.total = total = total + 1
+                bar.update(1)
+    return sampled
+
+
 def _died_record(ref: AssetRef, reason: str) -> dict:
     from pipeline.run.normalize import _digest
 
@@ -272,11 +348,13 @@ def _died_record(ref: AssetRef, reason: str) -> dict:
     return {"asset_id": asset_id, "status": AssetStatus.FAILED, "reason": reason}
 
 
-def _run_sample(executor, records, norm_stage, out_dir, config: RunConfig, retry_failed, progress) -> tuple[list[dict], int]:
+def _run_sample(executor, records, norm_stage, out_dir, config: RunConfig, retry_failed, progress,
+                sampled_early: set[str] = frozenset()) -> tuple[list[dict], int]:
     stage = StageDir(out_dir, "sample", config.sample_key(), fmt.SHARD_SCHEMA)
     stage.load()
     ok = [r for r in records if r["status"] == AssetStatus.OK]
-    todo = [(r["asset_id"], norm_stage.location(r["_key"])) for r in ok if _needs_run(stage, r["asset_id"], retry_failed)]
+    todo = [(r["asset_id"], norm_stage.location(r["_key"])) for r in ok
+            if r["asset_id"] not in sampled_early and _needs_run(stage, r["asset_id"], retry_failed)]
     _run_stage(executor, sample_task, todo, lambda item: item[0], stage, (norm_stage, stage, config.sample, config.normalize),
                lambda item, reason: {"status": AssetStatus.FAILED, "reason": f"sample stage: {reason}"}, "sample", progress)
     for r in ok:
@@ -289,7 +367,7 @@ def _run_sample(executor, records, norm_stage, out_dir, config: RunConfig, retry
     shards = _pack(executor, sampled, stage, out_dir, layout.SHARD_FILE, lambda r: r["row_bytes"],
                    config.shard_bytes, fmt.SHARD_ROW_GROUP, progress, key=lambda r: r["asset_id"])
     _assign(sampled, shards, "shard_file")
-    return shards, len(todo)
+    return shards, len(todo) + len(sampled_early)
 
 
 def _assign(records: list[dict], files: list[dict], column: str) -> None:
