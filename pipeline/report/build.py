@@ -74,11 +74,11 @@ def build_report(out_dir: str, html_path: str, options: ReportOptions = ReportOp
         _topology(assets),
         _fidelity(assets, manifest, gallery, oracle),
         _extremes(assets, options),
-        _gallery_section(gallery, options),
+        _gallery_section(gallery, options, assets.has("oracle_face_recall")),
         _run(manifest, out_dir),
     ]
     title = f"Curation report · {os.path.basename(os.path.abspath(out_dir))}"
-    subtitle = (f"{esc(os.path.abspath(out_dir))} · {len(assets):,} assets · built "
+    subtitle = (f"{esc(out_dir)} · {len(assets):,} assets · built "
                 f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} by <code>lato report</code>")
     doc = page.document(title, subtitle, sections)
     _write_atomic(html_path, doc)
@@ -208,7 +208,7 @@ def _fidelity(assets: data.Assets, manifest: dict, gallery: list[GalleryItem], o
         if assets.has("collision_rate"):
             plots.append(figures.histogram({"assets": assets.col("collision_rate")}, "collision rate", "share of vertices merged", log=True))
         if assets.has("max_faces_per_edge"):
-            plots.append(figures.histogram({"assets": assets.col("max_faces_per_edge")}, "max faces per edge", "faces on the busiest edge", bins=20))
+            plots.append(figures.histogram({"assets": assets.col("max_faces_per_edge")}, "max faces per edge", "faces on the busiest edge", integer=True))
         note = ("Recall, precision and collision rate from the sample stage's labels-only oracle "
                 "(<code>oracle_*</code> columns of assets.parquet), every asset that has them. ")
     else:
@@ -289,7 +289,7 @@ def _gallery(out_dir: str, assets: data.Assets, options: ReportOptions, oracle: 
     return items
 
 
-def _gallery_section(gallery: list[GalleryItem], options: ReportOptions) -> str:
+def _gallery_section(gallery: list[GalleryItem], options: ReportOptions, recorded: bool) -> str:
     if not gallery:
         return page.section("Gallery", '<p class="note">No asset has a shard row to show.</p>', "gallery")
     figs = []
@@ -313,8 +313,9 @@ def _gallery_section(gallery: list[GalleryItem], options: ReportOptions) -> str:
         figs.append(f"<figure>{picture}{caption}</figure>")
     n_sample = sum(g.pick.why == "sample" for g in gallery)
     n_worst = len(gallery) - n_sample
-    worst = (f"then the {n_worst} others with the lowest oracle face recall" if n_worst else
-             "no 'worst recall' picks (the run recorded no oracle recall)" if options.worst else "no 'worst recall' picks")
+    why_none = "the run recorded no oracle recall" if not recorded else "no other asset's oracle recall is below 1"
+    worst = (f"then the {n_worst} others with the lowest oracle face recall below 1" if n_worst else
+             f"no 'worst recall' picks ({why_none})" if options.worst else "no 'worst recall' picks")
     note = (f'<p class="note">{n_sample} asset(s) drawn with seed {options.seed} from those with a shard row, '
             f"{worst}. Left: the clean mesh, "
             "flat-shaded. Middle: the VDF points (a seeded subsample), coloured by the mean length of their three "

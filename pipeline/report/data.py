@@ -244,8 +244,8 @@ class GalleryPick:
 
 
 def gallery_picks(assets: Assets, n_sample: int, n_worst: int, seed: int) -> list[GalleryPick]:
-    """A fixed, seeded sample of the assets that have a shard row (input order), then the
-    ``n_worst`` others with the lowest oracle face recall (when the run recorded it)."""
+    """A fixed, seeded sample of the assets that have a shard row (input order), then up to
+    ``n_worst`` others with the lowest oracle face recall below 1 (when the run recorded it)."""
     has_row = assets.mask(AssetStatus.OK) & (assets.col("shard_file") != "")
     candidates = np.flatnonzero(has_row)
     rng = np.random.default_rng(seed)
@@ -254,7 +254,7 @@ def gallery_picks(assets: Assets, n_sample: int, n_worst: int, seed: int) -> lis
     recall = assets.col("oracle_face_recall")
     if recall is not None and n_worst > 0:
         rest = np.setdiff1d(candidates, chosen)
-        rest = rest[~np.isnan(recall[rest])]
+        rest = rest[recall[rest] < 1.0]  # an asset the labels hold perfectly is nobody's worst (NaN: unknown)
         order = rest[np.argsort(recall[rest], kind="stable")][:n_worst]
         picks += [GalleryPick(int(i), "worst recall") for i in order]
     return picks

@@ -51,12 +51,13 @@ def _human(value: float, _pos=None) -> str:
 
 
 def histogram(series: dict[str, np.ndarray], title: str, xlabel: str, log: bool = False,
-              bins: int | None = None, unit_range: bool = False) -> bytes | None:
+              bins: int | None = None, unit_range: bool = False, integer: bool = False) -> bytes | None:
     """Histogram of one or more named value arrays (NaNs dropped); None when nothing is left.
 
     ``log``: log-spaced bins over the positive values (zeros counted in the legend), unless the
     values span less than a decade and a half. ``unit_range``: values are fractions; bins end at 1.
-    ``bins`` defaults to 2·sqrt(n) within [10, 40]. The title gives the median of all values.
+    ``integer``: one bin per integer value (up to 60 of them). ``bins`` defaults to 2·sqrt(n)
+    within [10, 40]. The title gives the median of all values.
     """
     series = {k: np.asarray(v, np.float64)[~np.isnan(np.asarray(v, np.float64))] for k, v in series.items()}
     series = {k: v for k, v in series.items() if len(v)}
@@ -69,7 +70,10 @@ def histogram(series: dict[str, np.ndarray], title: str, xlabel: str, log: bool 
     with matplotlib.rc_context(STYLE):
         fig = _figure(4.0, 2.5)
         ax = fig.add_subplot()
-        edges = _bin_edges(every, bins, log, unit_range)
+        if integer and every.max() - every.min() <= 60:
+            log, edges = False, np.arange(every.min() - 0.5, every.max() + 1.5)
+        else:
+            edges = _bin_edges(every, bins, log, unit_range)
         zeros_shown = False
         for (name, values), color in zip(series.items(), (ACCENT, SECOND, "#10b981")):
             label, shown = name, values
@@ -89,6 +93,8 @@ def histogram(series: dict[str, np.ndarray], title: str, xlabel: str, log: bool 
             ax.xaxis.set_major_formatter(FuncFormatter(_human))
         else:  # fractions and small counts: plain decimals, no offset (precision 0.9990 .. 1.0000)
             ax.xaxis.set_major_formatter(ScalarFormatter(useOffset=False))
+        if integer:
+            ax.xaxis.set_major_locator(MaxNLocator(integer=True))
         ax.yaxis.set_major_locator(MaxNLocator(nbins=5, integer=True))
         median = float(np.median(every))
         shown_median = f"{median:.4f}" if unit_range else _human(float(f"{median:.3g}"))

@@ -33,7 +33,7 @@ td.n, th.n { text-align:right; font-variant-numeric:tabular-nums; white-space:no
 tr.mark td { background:#eff6ff; font-weight:600; }
 code, pre { font-family:ui-monospace,"DejaVu Sans Mono",monospace; font-size:12px; }
 td code { word-break:break-all; }
-pre { background:#f1f5f9; padding:10px; border-radius:6px; overflow:auto; max-height:340px; margin:6px 0; }
+pre { background:#f1f5f9; padding:10px; border-radius:6px; overflow:auto; max-height:520px; margin:6px 0; }
 .gallery { display:grid; grid-template-columns:repeat(auto-fill,minmax(560px,1fr)); gap:12px; }
 .gallery img { width:100%; height:auto; display:block; }
 figure { margin:0; border:1px solid var(--line); border-radius:8px; padding:6px 8px 8px; background:#fff; }
@@ -83,7 +83,8 @@ def table(headers: list[str], rows: list[list[str]], numeric: set[int] = frozens
     for r, row in enumerate(rows):
         cells = "".join(f'<td class="n">{c}</td>' if i in numeric else f"<td>{c}</td>" for i, c in enumerate(row))
         body.append(f'<tr class="mark">{cells}</tr>' if r in marked else f"<tr>{cells}</tr>")
-    return f"<table><thead><tr>{head}</tr></thead><tbody>{''.join(body)}</tbody></table>"
+    thead = f"<thead><tr>{head}</tr></thead>" if any(headers) else ""
+    return f"<table>{thead}<tbody>{''.join(body)}</tbody></table>"
 
 
 def cards(items: list[tuple[str, str, str]]) -> str:

@@ -107,7 +107,8 @@ def test_without_curation_columns_the_gallery_is_measured_and_no_threshold_is_ma
     doc = doc_path.read_text()
     assert info["gallery"] == SMALL.sample  # no recall recorded: no 'worst recall' picks
     assert "has no oracle columns" in doc and "What each filter threshold removes" not in doc
-    assert doc.count("oracle recall ") == SMALL.sample  # measured by the report for each gallery asset
+    assert doc.count(" · oracle recall ") == SMALL.sample  # measured by the report for each gallery asset
+    assert "no 'worst recall' picks (the run recorded no oracle recall)" in doc
 
 
 def test_with_curation_columns_thresholds_count_what_they_remove(run, tmp_path):
@@ -115,7 +116,14 @@ def test_with_curation_columns_thresholds_count_what_they_remove(run, tmp_path):
     doc_path = tmp_path / "cur.html"
     info = build_report(str(cur), str(doc_path), SMALL)
     doc = doc_path.read_text()
-    assert info["gallery"] == SMALL.sample + SMALL.worst and "worst recall" in doc
+    ids = table_ids = pq.read_table(cur / "assets.parquet").column("asset_id").to_pylist()
+    sampled = re.findall(r'<span class="tag">sample</span><code>([^<]+)</code>', doc)
+    recall_of = dict(zip(table_ids, pq.read_table(cur / "assets.parquet").column("oracle_face_recall").to_pylist()))
+    imperfect = [i for i in ids if recall_of[i] is not None and recall_of[i] < 1 and i not in sampled]
+    worst = re.findall(r'<span class="tag worst">worst recall</span><code>([^<]+)</code>', doc)
+    assert len(sampled) == SMALL.sample and len(worst) == min(SMALL.worst, len(imperfect)) > 0
+    assert sorted(recall_of[i] for i in worst) == sorted(recall_of[i] for i in imperfect)[:len(worst)]
+    assert info["gallery"] == len(sampled) + len(worst)
     assert "What each filter threshold removes" in doc
     table = pq.read_table(cur / "assets.parquet")
     recall = [v for v in table.column("oracle_face_recall").to_pylist() if v is not None]
