@@ -214,9 +214,13 @@ def _ply_header(data: bytes) -> tuple[str, list, int]:
 def binary_ply_has_mixed_polygons(data: bytes) -> bool:
     """True for a binary PLY whose face element is one list property with differing corner counts."""
     try:
-        order, elements, offset = _ply_header(data)
-    except (AssetError, ValueError):
-        return False
+        return _has_mixed_polygons(data)
+    except (AssetError, ValueError, TypeError, IndexError, KeyError, OverflowError):
+        return False  # not the case this reader is for: trimesh reads (or refuses) it
+
+
+def _has_mixed_polygons(data: bytes) -> bool:
+    order, elements, offset = _ply_header(data)
     if order == "ascii":
         return False
     for name, count, props in elements:
@@ -239,18 +243,29 @@ def binary_ply_has_mixed_polygons(data: bytes) -> bool:
 
 def read_binary_ply(data: bytes) -> tuple[np.ndarray, np.ndarray, dict]:
     """vertices (N,3) float64, faces (M,3) int64 of a binary PLY with a variable-length face list."""
+    try:
+        return _read_binary_ply(data)
+    except (ValueError, TypeError, IndexError, KeyError, OverflowError) as err:
+        raise AssetError(f"malformed binary PLY: {type(err).__name__}: {err}") from None
+
+
+def _read_binary_ply(data: bytes) -> tuple[np.ndarray, np.ndarray, dict]:
     order, elements, offset = _ply_header(data)
     verts = np.zeros((0, 3))
     tris: list[tuple[int, int, int]] = []
     bad = 0
     for name, count, props in elements:
-        if name == "face":
+        if any(isinstance(p[1], tuple) for p in props):
+            if name != "face" or len(props) != 1:
+                raise AssetError(f"binary PLY element {name!r} mixes list properties with others; not supported")
             ctype, itype = (np.dtype(order + d) for d in props[0][1])
             for _ in range(count):
                 if offset + ctype.itemsize > len(data):
                     raise AssetError(f"truncated PLY: face list ends at byte {offset} of {len(data)}")
                 k = int(np.frombuffer(data, ctype, 1, offset)[0])
                 offset += ctype.itemsize
+                if k < 0:
+                    raise AssetError(f"binary PLY: a face declares {k} corners")
                 if offset + k * itype.itemsize > len(data):
                     raise AssetError(f"truncated PLY: a face of {k} corners runs past the end of the file")
                 poly = np.frombuffer(data, itype, k, offset).astype(np.int64).tolist()

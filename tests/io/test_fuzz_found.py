@@ -29,3 +29,14 @@ def test_row_whose_edge_samples_sit_on_collapsed_faces():
     row["vertices"] = v.tobytes()
     with pytest.raises(CorruptRow, match="does not decode"):
         codec.decode_row(row)
+
+
+def test_binary_ply_with_a_second_face_element_of_scalars(tmp_path):
+    # fuzz_ply: "TypeError: data type '' not understood" from the variable-length face reader
+    head = (b"ply\nformat binary_little_endian 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+            b"property float z\nelement face 1\nproperty list uchar int vertex_indices\nelement face 1\n"
+            b"property float q\nend_header\n")
+    verts = b"\0" * 12 + b"\0\0\x80\x3f" + b"\0" * 8 + b"\0\0\x80\x3f" + b"\0" * 4
+    tri = b"\x03" + b"\0\0\0\0" + b"\x01\0\0\0" + b"\x02\0\0\0"
+    raw = load_bytes(head + verts + tri + b"\0" * 4, str(tmp_path / "x.ply"), max_bytes=1 << 20)
+    assert raw.faces.tolist() == [[0, 1, 2]]
