@@ -4,7 +4,8 @@ kernel compiled) against the first asset after ``python -m pipeline.run.warmup``
     .venv/bin/python bench/bench_coldstart.py [--asset PATH] [--points K]
 
 Each figure comes from a new Python process with its own ``LATO_CACHE_DIR`` (a temporary folder);
-imports are timed apart from the asset. Target: first asset after set-up < 1 s.
+imports (what a worker's set-up does: ``preload``) are timed apart from the asset (load, clean,
+sample + labels). Target: first asset after set-up < 1 s.
 """
 
 from __future__ import annotations
@@ -26,6 +27,8 @@ import pipeline
 from pipeline.format.codec import SampleConfig, sample_row
 from pipeline.geometry.clean import clean_and_normalize
 from pipeline.io.load import load_asset
+from pipeline.run.normalize import preload
+preload()  # what a worker does at start (trimesh, pymeshlab, manifold3d imports), before its first asset
 t1 = time.perf_counter()
 def one():
     raw = load_asset(sys.argv[1], max_bytes=1 << 30)
