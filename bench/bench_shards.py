@@ -4,8 +4,10 @@
 
 Each run starts from an empty output folder; cluster start-up is excluded (the executor exists
 before the run starts), everything else is in: normalize, sample + labels, packing, manifests.
-Prints, per worker count, wall seconds, assets per second, assets per second per core and the mean
-per-asset compute time, so the orchestration overhead is visible; then the 2-vs-1 speedup.
+Prints, per worker count, the median wall seconds of N runs (and every run), assets per second,
+assets per second per core and the mean per-asset compute time, so the orchestration overhead is
+visible; then the 2-vs-1 speedup of the medians, with the machine's load average before and after
+(the CPU may be shared: compare figures taken at the same load).
 """
 
 from __future__ import annotations
@@ -27,38 +29,46 @@ from pipeline.run.runner import RunConfig, run  # noqa: E402
 MANIFEST = os.path.join(REPO, "manifests", "sample_corpus.jsonl")
 
 
-def one_run(workers: int, config: RunConfig) -> dict:
+def runs(workers: int, config: RunConfig, repeats: int) -> list[dict]:
     executor = DaskExecutor(n_workers=workers, worker_setup=preload)
+    out = []
     try:
         # warm the workers (imports, numba kernels) on a throwaway run, as a long job would be
         warm = tempfile.mkdtemp(prefix="lato-bench-warm-")
         run([MANIFEST], warm, config, executor, progress=False)
         shutil.rmtree(warm)
-        out = tempfile.mkdtemp(prefix="lato-bench-")
-        summary = run([MANIFEST], out, config, executor, progress=False)
-        shutil.rmtree(out)
+        for _ in range(repeats):
+            folder = tempfile.mkdtemp(prefix="lato-bench-")
+            out.append(run([MANIFEST], folder, config, executor, progress=False).timing)
+            shutil.rmtree(folder)
     finally:
         executor.close()
-    return summary.timing
+    return out
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--points", type=int, default=819_200)
-    parser.add_argument("--repeats", type=int, default=3, help="runs per worker count; the best is kept")
+    parser.add_argument("--repeats", type=int, default=5, help="runs per worker count; the median is reported")
     args = parser.parse_args()
     config = RunConfig(normalize=NormalizeConfig(), sample=SampleConfig(n_points=args.points))
-    best = {}
-    for workers in (1, 2):
-        runs = [one_run(workers, config) for _ in range(args.repeats)]
-        best[workers] = min(runs, key=lambda t: t["wall seconds"])
-    print(f"bundled corpus, K = {args.points}, best of {args.repeats} runs per worker count, cores on machine: {os.cpu_count()}")
-    print(f"{'workers':>7s} {'wall s':>8s} {'assets/s':>9s} {'assets/s/core':>14s} {'compute s/asset':>16s}")
-    for workers, t in best.items():
+    load_before = os.getloadavg()
+    median = {}
+    for rnd in range(2):  # 1, 2, 1, 2 workers: drifts in the machine's load hit both alike
+        for workers in (1, 2):
+            median.setdefault(workers, []).extend(runs(workers, config, (args.repeats + 1 - rnd) // 2))
+    load_after = os.getloadavg()
+    print(f"bundled corpus, K = {args.points}, median of {args.repeats} runs per worker count, cores on machine: "
+          f"{os.cpu_count()}, load average before {load_before[0]:.2f} after {load_after[0]:.2f}")
+    print(f"{'workers':>7s} {'wall s':>8s} {'assets/s':>9s} {'assets/s/core':>14s} {'compute s/asset':>16s}  every run (s)")
+    mid = {}
+    for workers, timings in median.items():
+        timings = sorted(timings, key=lambda t: t["wall seconds"])
+        t = mid[workers] = timings[len(timings) // 2]
         print(f"{workers:7d} {t['wall seconds']:8.2f} {t['assets per second']:9.3f} {t['assets per second per core']:14.3f} "
-              f"{t['mean per-asset compute seconds']:16.3f}")
-    speedup = best[1]["wall seconds"] / best[2]["wall seconds"]
-    print(f"speedup 2 workers vs 1: {speedup:.2f}x (target >= 1.7x)")
+              f"{t['mean per-asset compute seconds']:16.3f}  {' '.join(str(x['wall seconds']) for x in timings)}")
+    speedup = mid[1]["wall seconds"] / mid[2]["wall seconds"]
+    print(f"speedup 2 workers vs 1 (medians): {speedup:.2f}x (target >= 1.8x)")
 
 
 if __name__ == "__main__":
