@@ -20,7 +20,7 @@ def sample_pairs(coords: np.ndarray, edges: np.ndarray, n_knn: int, n_random: in
 
     coords: (n, 3) int vertex voxel coordinates (distinct); edges: (E, 2) int (i < j, unique).
     Per vertex: ``n_knn`` pairs drawn at random from its ``2 * n_knn`` nearest other vertices
-    (Euclidean on the voxel grid, among the ``8 * n_knn`` vertices around it in Z-order: an
+    (Euclidean on the voxel grid, among the ``4 * n_knn`` vertices around it in Z-order: an
     approximate kNN, O(n); edges among them skipped), and ``n_random`` vertices drawn
     uniformly (self and edges skipped, so a vertex may get fewer). Returns pairs (P, 2) int64
     with i < j, unique and sorted, and labels (P,) float32, 1 for edges. Every edge is included.
@@ -32,7 +32,7 @@ def sample_pairs(coords: np.ndarray, edges: np.ndarray, n_knn: int, n_random: in
         return edges.copy(), np.ones(len(edges), np.float32)
     cand = [ekeys]
     if n_knn > 0:
-        cand.append(_knn_keys(coords, ekeys, n_knn, rng))
+        cand.append(_knn_keys(coords, edges, n_knn, rng))
     if n_random > 0:
         src = np.repeat(np.arange(n, dtype=np.int64), n_random)
         dst = rng.integers(0, n - 1, size=len(src))
@@ -46,13 +46,13 @@ def sample_pairs(coords: np.ndarray, edges: np.ndarray, n_knn: int, n_random: in
     return np.stack([keys // n, keys % n], axis=1), labels
 
 
-def _knn_keys(coords: np.ndarray, ekeys: np.ndarray, n_knn: int, rng: np.random.Generator) -> np.ndarray:
+def _knn_keys(coords: np.ndarray, edges: np.ndarray, n_knn: int, rng: np.random.Generator) -> np.ndarray:
     n = len(coords)
     pool = min(2 * n_knn, n - 1)
     q = np.ascontiguousarray(coords, dtype=np.int64)
     order = np.argsort(_morton(q), kind="stable")
-    nbr = _window_nearest(q, order, pool, 2 * pool)
-    return _pick(nbr, rng.random(nbr.shape), ekeys, n_knn)
+    nbr = _window_nearest(q, order, pool, pool)
+    return _pick(nbr, rng.random(nbr.shape), edges, n_knn)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -112,31 +112,34 @@ def _window_nearest(q, order, pool, window):
 
 
 @numba.njit(cache=True, nogil=True)
-def _is_edge(ekeys, key):
-    """Binary search of ``key`` in the sorted ``ekeys``."""
-    lo, hi = 0, ekeys.shape[0]
-    while lo < hi:
-        mid = (lo + hi) >> 1
-        if ekeys[mid] < key:
-            lo = mid + 1
-        else:
-            hi = mid
-    return lo < ekeys.shape[0] and ekeys[lo] == key
-
-
-@numba.njit(cache=True, nogil=True)
-def _pick(nbr, score, ekeys, k):
+def _pick(nbr, score, edges, k):
     """Per vertex i, the pair keys of the ``k`` neighbours nbr[i] of lowest score that are not
-    edges (all of them when fewer)."""
+    edges (all of them when fewer). Edges are looked up in a CSR adjacency: O(E + n * m)."""
     n, m = nbr.shape
+    deg = np.zeros(n + 1, np.int64)
+    for e in range(edges.shape[0]):
+        deg[edges[e, 0] + 1] += 1
+        deg[edges[e, 1] + 1] += 1
+    for i in range(n):
+        deg[i + 1] += deg[i]
+    fill = deg[:-1].copy()
+    adj = np.empty(deg[n], np.int64)
+    for e in range(edges.shape[0]):
+        a, b = edges[e, 0], edges[e, 1]
+        adj[fill[a]] = b
+        fill[a] += 1
+        adj[fill[b]] = a
+        fill[b] += 1
+    stamp = np.full(n, -1, np.int64)
     out = np.empty(n * k, np.int64)
     taken = 0
     sel = np.empty(k, np.int64)
     for i in range(n):
+        for t in range(deg[i], deg[i + 1]):
+            stamp[adj[t]] = i
         c = 0
         for j in range(m):  # insertion into the k best so far
-            a, b = min(i, nbr[i, j]), max(i, nbr[i, j])
-            if _is_edge(ekeys, a * n + b):
+            if stamp[nbr[i, j]] == i:
                 continue
             s = score[i, j]
             if c < k:
