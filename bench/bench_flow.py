@@ -32,6 +32,35 @@ from lato_model.flow.meshfile import mesh_summary  # noqa: E402
 from pipeline.eval.metrics import mesh_distance_metrics  # noqa: E402
 
 
+def structure_fidelity(models, manifest: str, seeds: list[int], sampler: SamplerConfig) -> None:
+    """IoU of structure-flow samples (conditioned on each training asset's vertex count) with that
+    asset's occupancy, and with the closest training asset."""
+    from lato_model.flow.generate import sample_structure
+    from lato_model.train.flow import read_structures
+
+    cfg = models.vae.cfg
+    assets = read_structures(manifest, cfg.base_resolution, levels=cfg.levels)
+    r = cfg.base_resolution
+    keys = [set((a.voxels @ np.array([r * r, r, 1])).tolist()) for a in assets]
+    print("| asset | vertices (c_v) | active voxels | sampled voxels (median) | IoU with it (median) | "
+          "closest training asset is it |")
+    print("|---|---:|---:|---:|---:|---:|")
+    ious = []
+    for a, k in zip(assets, keys):
+        sizes, own, hits = [], [], 0
+        for s in seeds:
+            v = sample_structure(models.structure, a.n_vertices, s, sampler)
+            ks = set((v.astype(np.int64) @ np.array([r * r, r, 1])).tolist())
+            iou = [len(ks & kk) / max(len(ks | kk), 1) for kk in keys]
+            sizes.append(len(v))
+            own.append(iou[keys.index(k)])
+            hits += int(np.argmax(iou) == keys.index(k))
+        ious.append(statistics.median(own))
+        print(f"| {a.asset_id[:8]} | {a.n_vertices:,} | {len(a.voxels):,} | {statistics.median(sizes):,.0f} | "
+              f"{statistics.median(own):.3f} | {hits} / {len(seeds)} |", flush=True)
+    print(f"| **median** | | | | {statistics.median(ious):.3f} | |")
+
+
 def vertex_control(models, requested: list[int], seeds: list[int], sampler: SamplerConfig) -> list[dict]:
     rows = []
     for n in requested:
@@ -131,7 +160,7 @@ def main() -> int:
     ap.add_argument("--structure", required=True)
     ap.add_argument("--latent", required=True)
     ap.add_argument("--manifest", default=None, help="remesh every asset of this manifest (the VAE's training set)")
-    ap.add_argument("--requested", default="25,300,800,1300", help="vertex counts to request (comma separated)")
+    ap.add_argument("--requested", default="25,300,500,800,1300", help="vertex counts to request (comma separated)")
     ap.add_argument("--seeds", type=int, default=3, help="seeds per requested count")
     ap.add_argument("--steps", type=int, default=25)
     ap.add_argument("--shift", type=float, default=3.0)
@@ -146,6 +175,9 @@ def main() -> int:
     requested = [int(x) for x in args.requested.split(",")]
     print(f"torch threads {torch.get_num_threads()}; sampler {sampler}\n")
     t0 = time.perf_counter()
+    if args.manifest:
+        structure_fidelity(models, args.manifest, list(range(args.seeds)), sampler)
+        print()
     rows = vertex_control(models, requested, list(range(args.seeds)), sampler)
     print_vertex_table(rows, requested)
     print()

@@ -14,6 +14,7 @@ import json
 import math
 import os
 import time
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -55,8 +56,12 @@ def load_models(vae_run: str, latent_run: str, structure_run: str | None = None,
 
     check_rule(face_rule)
 
-    vae, _ = load_run(vae_run, map_location=device)
+    vae, payload = load_run(vae_run, map_location=device)
     latent = load_flow_run(latent_run, "latent", device)
+    trained_on = latent.info.get("vae_checkpoint_step")
+    if trained_on is not None and int(payload["step"]) != int(trained_on):
+        warnings.warn(f"the latent flow {latent_run} was trained on latents of the VAE checkpoint at step "
+                      f"{trained_on}, but {vae_run} is now at step {payload['step']}: retrain the latent flow")
     structure = load_flow_run(structure_run, "structure", device) if structure_run else None
     res = int(vae.cfg.base_resolution)
     for name, run in (("latent", latent), ("structure", structure)):

@@ -441,6 +441,13 @@ def vae_settings(vae: str) -> tuple[object, str | None]:
     return load_config(vae), None
 
 
+def vae_checkpoint_step(vae_run: str) -> int:
+    """The optimiser step of a VAE run's checkpoint."""
+    from lato_model.train.vae import CHECKPOINT_FILE
+
+    return int(load_checkpoint(os.path.join(vae_run, CHECKPOINT_FILE))["step"])
+
+
 def read_latents(manifest: str, vae_run: str, device: str = "cpu") -> list[FlowAsset]:
     """Every asset of a manifest as the frozen VAE's posterior means on its active voxels."""
     from lato_model.train.vae import load_run, make_loader, to_device
@@ -479,6 +486,8 @@ def train_flow_from_manifest(kind: str, manifest: str, vae: str, out_dir: str, *
         assets = read_structures(manifest, vae_cfg.base_resolution, levels=vae_cfg.levels)
     info = {"manifest": os.path.abspath(manifest), "vae": os.path.abspath(vae_run) if vae_run else vae,
             "vae_config": vae_cfg.to_dict(), "levels": int(vae_cfg.levels)}
+    if kind == "latent":  # the latents belong to this VAE checkpoint: generation checks it is the same one
+        info["vae_checkpoint_step"] = vae_checkpoint_step(vae_run)
     return train_flow(cfg, assets, out_dir, base_resolution=vae_cfg.base_resolution, info=info, resume=resume,
                       show_progress=show_progress, dist_info=DistInfo(device=device))
 
