@@ -179,3 +179,24 @@ def test_bad_manifests_name_the_file_and_line(tmp_path, capsys, name, text, need
     assert shards(tmp_path / "out", inputs=[p]) == 2
     err = capsys.readouterr().err
     assert str(p) in err and needle in err, err
+
+
+@pytest.mark.parametrize("tamper", ["outside", "emptied", "fifo"])
+def test_verify_refuses_tampered_manifests_without_blocking(tmp_path, capsys, tamper):
+    out = tmp_path / "out"
+    assert shards(out, inputs=FEW[:1]) == 0
+    path = out / "manifest.json"
+    manifest = json.loads(path.read_text())
+    if tamper == "outside":
+        manifest["files"]["shards"][0]["path"] = "../../etc/passwd"
+        needle = "points outside the dataset folder"
+    elif tamper == "emptied":
+        manifest["files"]["shards"] = []
+        needle = "1 ok assets but the shard files listed hold 0 rows"
+    else:
+        os.remove(out / "shards" / "shard-00000.parquet")
+        os.mkfifo(out / "shards" / "shard-00000.parquet")
+        needle = "not a regular file"
+    path.write_text(json.dumps(manifest))
+    assert main(["verify", str(out)]) == 1
+    assert needle in capsys.readouterr().out
