@@ -84,21 +84,38 @@ def test_distinct_shapes_of_equal_counts_are_not_merged():
     assert similarity(a, c) == 1.0
 
 
+def _all_meshes(out):
+    import pyarrow.parquet as pq
+
+    from pipeline.format import schema as fmt
+
+    rows = []
+    for f in sorted((out / "meshes").glob("*.parquet")):
+        rows += pq.read_table(f).to_pylist()
+    return [fmt.decode_mesh_row(r) for r in rows]
+
+
 def test_bundled_corpus_distinct_assets_not_merged(tmp_path):
     out = tmp_path / "out"
     assert main(["normalize", str(SAMPLE_CORPUS), "--out", str(out), "--quiet", "--max-failed", "-1"]) == 0
     records = layout.read_assets(str(out))
     assert not [r for r in records if r["status"] == "duplicate"]
+    # stronger than the run (whose groups by face count hold one asset each here): even compared
+    # across groups, no two distinct assets are similar enough to merge
+    meshes = _all_meshes(out)
+    assert len(meshes) == 14
+    assert find_near_duplicates(meshes) == []
 
 
 @pytest.mark.slow
 def test_shared_corpus_distinct_assets_not_merged(corpus, tmp_path):
-    """Every near-duplicate the run marks in the shared corpus is the same file content (a byte copy
-    in another folder): no two distinct assets are merged."""
+    """No near-duplicate is marked in the shared corpus (every duplicate there is a byte or geometry
+    copy), and even compared across face-count groups no two distinct assets would merge."""
     out = tmp_path / "out"
     assert main(["normalize", str(corpus), "--out", str(out), "--quiet", "--max-failed", "-1"]) == 0
     records = layout.read_assets(str(out))
-    by_id = {r["asset_id"]: r for r in records if r["status"] == "ok"}
-    for r in records:
-        if r["status"] == "duplicate" and r["reason"].startswith("near-duplicate"):
-            pytest.fail(f"{r['path']} merged into {by_id[r['duplicate_of']]['path']}: {r['reason']}")
+    near = [r for r in records if r["status"] == "duplicate" and r["reason"].startswith("near-duplicate")]
+    assert not near, [(r["path"], r["reason"]) for r in near]
+    meshes = _all_meshes(out)
+    assert len(meshes) >= 40
+    assert find_near_duplicates(meshes) == []
