@@ -45,11 +45,18 @@ class NormalizeConfig:
 
 
 def preload() -> None:
-    """Import the heavy libraries once in the parent, so forked children do not each pay for it."""
+    """A worker's set-up: import the heavy libraries and load every numba kernel (from the kernel
+    cache, see ``pipeline.run.warmup``) once in the parent, so neither forked children nor the
+    first asset pay for it."""
     import manifold3d  # noqa: F401
     import pymeshlab  # noqa: F401
     import trimesh  # noqa: F401
+    import trimesh.exchange.gltf  # noqa: F401
     import trimesh.exchange.load  # noqa: F401
+
+    from pipeline.run.warmup import warmup
+
+    warmup()
 
 
 def normalize_asset(ref: AssetRef, config: NormalizeConfig) -> tuple[dict, CleanMesh | None]:

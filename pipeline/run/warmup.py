@@ -15,8 +15,14 @@ import time
 import numpy as np
 
 
+_DONE: dict = {}
+
+
 def warmup() -> dict:
-    """Compile (or load) every kernel of normalize, sample, decode and the oracle; return a summary."""
+    """Compile (or load) every kernel of normalize, sample, decode and the oracle, once per process;
+    return a summary."""
+    if _DONE:
+        return _DONE
     start = time.perf_counter()
     from pipeline.format.codec import SampleConfig, decode_row, sample_row, warm_up
     from pipeline.geometry.clean import clean_and_normalize
@@ -37,7 +43,8 @@ def warmup() -> dict:
         pass
     folder = os.environ.get("NUMBA_CACHE_DIR", "")
     files = sum(len(fs) for _, _, fs in os.walk(folder)) if folder else 0
-    return {"cache_dir": folder, "cache_files": files, "seconds": round(time.perf_counter() - start, 2)}
+    _DONE.update(cache_dir=folder, cache_files=files, seconds=round(time.perf_counter() - start, 2))
+    return _DONE
 
 
 def main() -> None:
