@@ -56,7 +56,8 @@ class StreamingMeshDataset(IterableDataset):
         self.options = ItemOptions(points_per_asset=points_per_asset, base_resolution=base_resolution, levels=levels,
                                    feature_layout=feature_layout, resample=resample, n_knn=n_knn, n_random=n_random,
                                    augment=augment, n_points=int(sample.get("n_points") or 0),
-                                   edge_fraction=float(sample.get("edge_fraction") or 0.0))
+                                   edge_fraction=float(sample.get("edge_fraction") or 0.0),
+                                   point_dilation=sample.get("point_dilation"))
         if not resample and sample.get("samples") is False:
             raise LoaderError(f"{self.manifest.location}: shards were written with --no-samples; pass resample=True")
         self.seed, self.shuffle, self.drop_last = int(seed), bool(shuffle), bool(drop_last)

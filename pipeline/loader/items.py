@@ -34,8 +34,9 @@ _SAMPLE_COLUMNS = ["sample_counts", "sample_bary", "edge_sample_counts", "edge_s
 
 @dataclass(frozen=True)
 class ItemOptions:
-    """Read-time options (see ``StreamingMeshDataset``). ``n_points`` / ``edge_fraction`` are the
-    run's, for ``resample`` without ``points_per_asset``."""
+    """Read-time options (see ``StreamingMeshDataset``). ``n_points``, ``edge_fraction`` and
+    ``point_dilation`` are the run's (for ``resample`` without ``points_per_asset``, and for active
+    voxels the loader recomputes)."""
 
     points_per_asset: int | None = None
     base_resolution: int | None = None
@@ -47,6 +48,7 @@ class ItemOptions:
     augment: bool = False
     n_points: int = vdf.DEFAULT_N_POINTS
     edge_fraction: float = 0.0
+    point_dilation: float | None = None  # the run's; None: 1 / (4R - 1) at the grid computed on
 
     def __post_init__(self):
         if self.feature_layout not in FEATURE_LAYOUTS:
@@ -258,12 +260,13 @@ def build_item(row: dict, opts: ItemOptions, seed: int, epoch: int) -> dict:
 
     # active voxels at res
     if recompute or (opts.resample and int(row["n_points"]) > 0):
-        active = labels.active_voxels(vertices, faces, points, res)
+        active = labels.active_voxels(vertices, faces, points, res, opts.point_dilation)
     else:
         stored = coarsen(_blob(row, "active_voxels", "<u2", 3).astype(np.int32), stored_res.bit_length() - res.bit_length(), res)
         if opts.resample:  # a --no-samples shard stores the surface voxels: add the new points, dilated
             empty = np.zeros((0, 3), np.float32)
-            active = _union(stored, labels.active_voxels(empty, np.zeros((0, 3), np.int32), points, res), res)
+            splat = labels.active_voxels(empty, np.zeros((0, 3), np.int32), points, res, opts.point_dilation)
+            active = _union(stored, splat, res)
         else:
             active = stored
     item["features"], item["points"], item["point_voxel"] = group_points(feats, active, res, opts.feature_layout == "lato")
