@@ -74,7 +74,7 @@ def build_report(out_dir: str, html_path: str, options: ReportOptions = ReportOp
         _topology(assets),
         _fidelity(assets, manifest, gallery, oracle),
         _extremes(assets, options),
-        _gallery_section(gallery, options, assets.has("oracle_face_recall")),
+        _gallery_section(gallery, options, assets.known("oracle_face_recall")),
         _run(manifest, out_dir),
     ]
     title = f"Curation report · {os.path.basename(os.path.abspath(out_dir))}"
@@ -198,16 +198,20 @@ def _fidelity(assets: data.Assets, manifest: dict, gallery: list[GalleryItem], o
     measured = list(oracle.values()) or [g.oracle for g in gallery if g.oracle]
     where, scope = (("lato oracle", f"all {len(measured)} assets of the <code>lato oracle --json</code> file") if oracle
                     else ("gallery", f"the {len(measured)} gallery assets"))
-    has_columns = assets.has("oracle_face_recall")
+    has_columns = assets.known("oracle_face_recall")
+    if not has_columns and not measured:
+        return page.section("Fidelity: the labels-only oracle", '<p class="note">No asset has labels to rebuild from '
+                            "(no shard rows: a normalize-only run, or no asset ok), so there is nothing for the oracle "
+                            "to measure.</p>", "fidelity")
     parts = []
     if has_columns:
         plots = [
             figures.histogram({"assets": assets.col("oracle_face_recall")}, "oracle face recall", "recall", unit_range=True),
             figures.histogram({"assets": assets.col("oracle_face_precision")}, "oracle face precision", "precision", unit_range=True),
         ]
-        if assets.has("collision_rate"):
+        if assets.known("collision_rate"):
             plots.append(figures.histogram({"assets": assets.col("collision_rate")}, "collision rate", "share of vertices merged", log=True))
-        if assets.has("max_faces_per_edge"):
+        if assets.known("max_faces_per_edge"):
             plots.append(figures.histogram({"assets": assets.col("max_faces_per_edge")}, "max faces per edge", "faces on the busiest edge", integer=True))
         note = ("Recall, precision and collision rate from the sample stage's labels-only oracle "
                 "(<code>oracle_*</code> columns of assets.parquet), every asset that has them. ")
@@ -216,7 +220,7 @@ def _fidelity(assets: data.Assets, manifest: dict, gallery: list[GalleryItem], o
             figures.histogram({where: [m["face_recall"] for m in measured]}, f"face recall ({where})", "recall", unit_range=True),
             figures.histogram({where: [m["face_precision"] for m in measured]}, f"face precision ({where})", "precision", unit_range=True),
         ]
-        note = ("This run's assets table has no oracle columns (a run from before fidelity-aware curation), so "
+        note = ("This run's assets table has no oracle figures (a run from before fidelity-aware curation), so "
                 f"recall and precision below cover {scope} only. ")
     plots.append(figures.histogram({where: [m["cd_l1"] for m in measured]}, f"Chamfer L1 ({where})", "CD-L1", log=True))
     note += (f"Chamfer L1 needs dense sampling: it covers {scope} "

@@ -55,6 +55,11 @@ class Assets:
             self._cache[name] = values
         return self._cache[name]
 
+    def known(self, name: str) -> bool:
+        """The run wrote column ``name`` (numeric) and at least one asset has a value in it."""
+        values = self.col(name)
+        return values is not None and bool((~np.isnan(values)).any())
+
     def mask(self, status: str) -> np.ndarray:
         return self.col("status") == status
 
@@ -195,9 +200,9 @@ def threshold_effects(assets: Assets, config: dict) -> list[ThresholdEffect]:
     used = _configured_thresholds(config)
     out = []
     for rule in RULES:
-        values = assets.col(rule.column)
-        if values is None:
+        if not assets.known(rule.column):  # not written, or null throughout (a normalize-only run)
             continue
+        values = assets.col(rule.column)
         known = ~np.isnan(values)
         thresholds = sorted(set(rule.thresholds) | ({used[rule.option]} if rule.option in used else set()),
                             reverse=not rule.keep_at_least)

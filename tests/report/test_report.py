@@ -15,7 +15,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from conftest import SAMPLE_MANIFEST
+from conftest import SAMPLE_CORPUS, SAMPLE_MANIFEST
 from pipeline.cli import main
 from pipeline.eval.oracle import oracle_row, run_oracle
 from pipeline.format import layout
@@ -106,7 +106,7 @@ def test_without_curation_columns_the_gallery_is_measured_and_no_threshold_is_ma
     info = build_report(str(old), str(doc_path), SMALL)
     doc = doc_path.read_text()
     assert info["gallery"] == SMALL.sample  # no recall recorded: no 'worst recall' picks
-    assert "has no oracle columns" in doc and "What each filter threshold removes" not in doc
+    assert "has no oracle figures" in doc and "What each filter threshold removes" not in doc
     assert doc.count(" · oracle recall ") == SMALL.sample  # measured by the report for each gallery asset
     assert "no 'worst recall' picks (the run recorded no oracle recall)" in doc
 
@@ -148,6 +148,19 @@ def test_oracle_json_covers_every_asset_and_a_bad_line_is_named(run, tmp_path):
     lines.write_text(lines.read_text() + '{"asset_id": "not-in-this-run", "face_recall": 1, "face_precision": 1, "cd_l1": 0}\n')
     with pytest.raises(ValueError, match=rf"oracle.jsonl:{len(results) + 1}: asset 'not-in-this-run' is not in this dataset"):
         build_report(str(run), str(doc_path), ReportOptions(sample=0, worst=0, oracle_json=str(lines)))
+
+
+def test_a_normalize_only_run_reports_without_a_gallery_or_oracle(tmp_path):
+    out = tmp_path / "norm"
+    inputs = [SAMPLE_CORPUS / "broken", SAMPLE_CORPUS / "obj" / "trimesh_negative_indices.obj"]
+    assert main(["normalize", *map(str, inputs), "--out", str(out), "--quiet", "--no-isolate", "--max-failed", "-1"]) == 0
+    doc_path = tmp_path / "norm.html"
+    info = build_report(str(out), str(doc_path), SMALL)
+    doc = doc_path.read_text()
+    assert info["gallery"] == 0 and "No asset has a shard row to show." in doc
+    assert "nothing for the oracle to measure" in doc and "What each filter threshold removes" not in doc
+    assert doc.count("<br><code>") == 3  # the three broken files, each its own reason with its asset
+    assert all(png.startswith(b"\x89PNG") for png in _images(doc))
 
 
 def test_cli_writes_the_report_and_names_a_bad_folder(run, tmp_path, capsys):
