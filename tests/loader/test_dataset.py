@@ -286,3 +286,14 @@ def test_memory_is_bounded_by_the_block(run_dir):
 def test_resample_reads_no_stored_samples(run_dir):
     ds = StreamingMeshDataset(run_dir, resample=True, points_per_asset=64, **FAST)
     assert "sample_bary" not in ds.options.columns() and "sample_bary" in StreamingMeshDataset(run_dir).options.columns()
+
+
+def test_pairs_are_fresh_per_epoch_and_deterministic(run_dir):
+    def pairs(epoch):
+        ds = StreamingMeshDataset(run_dir, shuffle=False, points_per_asset=64)
+        ds.set_epoch(epoch)
+        return {it["asset_id"]: it["pairs"] for it in ds}
+
+    a, b, again = pairs(0), pairs(1), pairs(0)
+    assert all(np.array_equal(a[k], again[k]) for k in a)
+    assert sum(not np.array_equal(a[k], b[k]) for k in a) >= len(a) // 2
