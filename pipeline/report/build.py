@@ -192,64 +192,76 @@ def _topology(assets: data.Assets) -> str:
     return page.section("Topology", body, "topology")
 
 
+FIDELITY = "Fidelity: the labels-only oracle"
+
+
 def _fidelity(assets: data.Assets, manifest: dict, gallery: list[GalleryItem], oracle: dict[str, dict]) -> str:
     """Recall/precision over every asset when the run recorded them; CD over every asset of a
     ``lato oracle --json`` file when given, else over the gallery (measured by this report)."""
     measured = list(oracle.values()) or [g.oracle for g in gallery if g.oracle]
-    where, scope = (("lato oracle", f"all {len(measured)} assets of the <code>lato oracle --json</code> file") if oracle
-                    else ("gallery", f"the {len(measured)} gallery assets"))
-    has_columns = assets.known("oracle_face_recall")
-    if not has_columns and not measured:
-        return page.section("Fidelity: the labels-only oracle", '<p class="note">No asset has labels to rebuild from '
-                            "(no shard rows: a normalize-only run, or no asset ok), so there is nothing for the oracle "
-                            "to measure.</p>", "fidelity")
-    parts = []
-    if has_columns:
-        plots = [
-            figures.histogram({"assets": assets.col("oracle_face_recall")}, "oracle face recall", "recall", unit_range=True),
-            figures.histogram({"assets": assets.col("oracle_face_precision")}, "oracle face precision", "precision", unit_range=True),
-        ]
-        if assets.known("collision_rate"):
-            plots.append(figures.histogram({"assets": assets.col("collision_rate")}, "collision rate", "share of vertices merged", log=True))
-        if assets.known("max_faces_per_edge"):
-            plots.append(figures.histogram({"assets": assets.col("max_faces_per_edge")}, "max faces per edge", "faces on the busiest edge", integer=True))
+    if oracle:
+        where, scope = "lato oracle", f"all {len(measured)} assets of the <code>lato oracle --json</code> file"
+    else:
+        where, scope = "gallery", f"the {len(measured)} gallery assets"
+    recorded = assets.known("oracle_face_recall")
+    if not recorded and not measured:
+        return page.section(FIDELITY, '<p class="note">No asset has labels to rebuild from (no shard rows: a '
+                            "normalize-only run, or no asset ok), so there is nothing for the oracle to measure.</p>",
+                            "fidelity")
+    if recorded:
+        plots = _recorded_plots(assets)
         note = ("Recall, precision and collision rate from the sample stage's labels-only oracle "
                 "(<code>oracle_*</code> columns of assets.parquet), every asset that has them. ")
     else:
-        plots = [
-            figures.histogram({where: [m["face_recall"] for m in measured]}, f"face recall ({where})", "recall", unit_range=True),
-            figures.histogram({where: [m["face_precision"] for m in measured]}, f"face precision ({where})", "precision", unit_range=True),
-        ]
+        plots = [figures.histogram({where: [m["face_recall"] for m in measured]}, f"face recall ({where})", "recall",
+                                   unit_range=True),
+                 figures.histogram({where: [m["face_precision"] for m in measured]}, f"face precision ({where})",
+                                   "precision", unit_range=True)]
         note = ("This run's assets table has no oracle figures (a run from before fidelity-aware curation), so "
                 f"recall and precision below cover {scope} only. ")
     plots.append(figures.histogram({where: [m["cd_l1"] for m in measured]}, f"Chamfer L1 ({where})", "CD-L1", log=True))
-    note += (f"Chamfer L1 needs dense sampling: it covers {scope} "
-             "(as <code>lato oracle</code> measures it; about 0.002 is the sampling floor for a unit-size mesh).")
-    parts.append(f'<p class="note">{note}</p>')
-    parts.append('<div class="grid">' + "".join(page.img(p, "histogram") for p in plots if p is not None) + "</div>")
-    effects = data.threshold_effects(assets, manifest.get("config", {}))
-    if effects:
-        tables = []
-        for option in dict.fromkeys(e.option for e in effects):
-            rows, marked = [], set()
-            for e in (e for e in effects if e.option == option):
-                if e.configured:
-                    marked.add(len(rows))
-                rows.append([f"<code>{e.threshold:g}</code>" + (" this run" if e.configured else ""),
-                             f"{num(e.assets_removed)} of {num(e.assets_with_value)} "
-                             f"({100 * e.assets_removed / max(e.assets_with_value, 1):.1f}%)",
-                             f"{num(e.faces_removed)} ({100 * e.faces_removed / max(e.faces_with_value, 1):.1f}%)",
-                             num(e.p10_recall_kept), num(e.p10_precision_kept)])
-            tables.append(page.table([option, "assets", "faces", "p10 recall", "p10 precision"],
-                                     rows, {1, 2, 3, 4}, marked))
-        parts.append("<h3>What each filter threshold removes (assets, faces) and keeps (worst decile)</h3>")
-        parts.append('<div class="cols3">' + "".join(f"<div>{t}</div>" for t in tables) + "</div>")
-        parts.append('<p class="note">Among the assets that have the figure; p10 recall / precision: the worst decile '
-                     "of the assets the threshold keeps. A threshold the run used is highlighted.</p>")
-    else:
-        parts.append('<p class="note">Filter thresholds (<code>--min-face-recall</code>, <code>--min-face-precision</code>, '
-                     "<code>--max-collision-rate</code>) need the curation columns; this run has none.</p>")
-    return page.section("Fidelity: the labels-only oracle", "".join(parts), "fidelity")
+    note += (f"Chamfer L1 needs dense sampling: it covers {scope} (as <code>lato oracle</code> measures it; about "
+             "0.002 is the sampling floor for a unit-size mesh).")
+    parts = [f'<p class="note">{note}</p>',
+             '<div class="grid">' + "".join(page.img(p, "histogram") for p in plots if p is not None) + "</div>",
+             _threshold_tables(data.threshold_effects(assets, manifest.get("config", {})))]
+    return page.section(FIDELITY, "".join(parts), "fidelity")
+
+
+def _recorded_plots(assets: data.Assets) -> list[bytes | None]:
+    """Histograms of the curation columns the run wrote."""
+    specs = [("oracle_face_recall", "oracle face recall", "recall", {"unit_range": True}),
+             ("oracle_face_precision", "oracle face precision", "precision", {"unit_range": True}),
+             ("collision_rate", "collision rate", "share of vertices merged", {"log": True}),
+             ("max_faces_per_edge", "max faces per edge", "faces on the busiest edge", {"integer": True})]
+    return [figures.histogram({"assets": assets.col(column)}, title, xlabel, **kw)
+            for column, title, xlabel, kw in specs if assets.known(column)]
+
+
+def _threshold_tables(effects: list[data.ThresholdEffect]) -> str:
+    """One table per filter option: what each threshold removes and what the kept assets' worst decile is."""
+    if not effects:
+        return ('<p class="note">Filter thresholds (<code>--min-face-recall</code>, <code>--min-face-precision</code>, '
+                "<code>--max-collision-rate</code>) need the curation columns; this run has none.</p>")
+    tables = []
+    for option in dict.fromkeys(e.option for e in effects):
+        rows, marked = [], set()
+        for e in (e for e in effects if e.option == option):
+            if e.configured:
+                marked.add(len(rows))
+            rows.append([f"<code>{e.threshold:g}</code>" + (" this run" if e.configured else ""),
+                         f"{num(e.assets_removed)} of {num(e.assets_with_value)} ({_share(e.assets_removed, e.assets_with_value)})",
+                         f"{num(e.faces_removed)} ({_share(e.faces_removed, e.faces_with_value)})",
+                         num(e.p10_recall_kept), num(e.p10_precision_kept)])
+        tables.append(page.table([option, "assets", "faces", "p10 recall", "p10 precision"], rows, {1, 2, 3, 4}, marked))
+    return ("<h3>What each filter threshold removes (assets, faces) and keeps (worst decile)</h3>"
+            '<div class="cols3">' + "".join(f"<div>{t}</div>" for t in tables) + "</div>"
+            '<p class="note">Among the assets that have the figure; p10 recall / precision: the worst decile of the '
+            "assets the threshold keeps. A threshold the run used is highlighted.</p>")
+
+
+def _share(part: int, whole: int) -> str:
+    return f"{100 * part / max(whole, 1):.1f}%"
 
 
 def _extremes(assets: data.Assets, options: ReportOptions) -> str:
