@@ -28,7 +28,7 @@ from pipeline.report.page import esc, num
 @dataclass(frozen=True)
 class ReportOptions:
     """How much the report shows: ``sample`` seeded gallery assets (``seed``), ``worst`` more by
-    oracle face recall, ``top`` rows in the slowest/largest/reason tables, ``oracle_points`` surface
+    oracle face recall, ``top`` rows in the slowest and largest tables, ``oracle_points`` surface
     points per side for the gallery's Chamfer distances (as ``lato oracle --points``); ``oracle_json``:
     the per-asset lines of ``lato oracle DIR --json PATH``, whose figures then cover every asset."""
 
@@ -69,7 +69,7 @@ def build_report(out_dir: str, html_path: str, options: ReportOptions = ReportOp
     gallery = _gallery(out_dir, assets, options, oracle)
     sections = [
         _overview(assets, manifest),
-        _status(assets, options),
+        _status(assets),
         _geometry(assets, manifest),
         _topology(assets),
         _fidelity(assets, manifest, gallery, oracle),
@@ -124,9 +124,12 @@ def _overview(assets: data.Assets, manifest: dict) -> str:
     return page.section("Overview", page.cards(items), "overview")
 
 
-def _status(assets: data.Assets, options: ReportOptions) -> str:
+REASON_ROWS = 15
+
+
+def _status(assets: data.Assets) -> str:
     counts = _counts(assets)
-    groups, left = data.reason_groups(assets, limit=max(options.top, 1) + 5)
+    groups, left = data.reason_groups(assets, limit=REASON_ROWS)
     rows = []
     for g in groups:
         rec = assets.record(g.example_index)
@@ -137,7 +140,8 @@ def _status(assets: data.Assets, options: ReportOptions) -> str:
     if left:
         table += f'<p class="note">{left} rarer reason pattern(s) not shown.</p>'
     dup = counts.get("duplicate", 0)
-    dup_note = f'<p class="note">{dup:,} duplicate(s): identical id or cleaned geometry of an earlier asset (<code>duplicate_of</code>).</p>' if dup else ""
+    dup_note = (f'<p class="note">{dup:,} duplicate(s) of an earlier asset: same id or geometry '
+                "(<code>duplicate_of</code> names it).</p>") if dup else ""
     body = (f'<div class="split"><div>{page.img(figures.status_bars(counts), "assets by status")}</div>'
             f"<div><h3>Commonest reasons</h3>{table}{dup_note}</div></div>")
     return page.section("Status and failure reasons", body, "status")
