@@ -288,6 +288,8 @@ def _add_flow_commands(sub) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, metavar="OUT", help="output mesh file (.obj or .glb)")
     p.add_argument("--max-bytes", type=int, default=512 << 20, help="refuse larger input files (default 512 MiB)")
+    p.add_argument("--metric-points", type=int, default=100_000,
+                   help="surface points per side for the Chamfer distance to the input (default 100k, as the oracle)")
     _sampler_options(p)
     p.set_defaults(func=cmd_remesh)
 # ---- end flows
@@ -370,8 +372,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("asset_id", metavar="ASSET_ID")
     p.add_argument("--npz", required=True, metavar="PATH")
     p.set_defaults(func=cmd_show)
-    _add_flow_commands(sub)
     _add_curation_commands(sub)
+    _add_flow_commands(sub)
     return parser
 
 

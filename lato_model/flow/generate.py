@@ -230,7 +230,7 @@ def remesh_command(args, vertices: np.ndarray, faces: np.ndarray, center: np.nda
     if not rec["valid"]:
         print(f"lato remesh: the generated mesh is invalid ({'; '.join(rec['problems'])}); nothing written")
         return 1
-    d = mesh_distance_metrics(v, f, vertices, faces, n_points=100_000)
+    d = mesh_distance_metrics(v, f, vertices, faces, n_points=args.metric_points)
     write_mesh(args.out, (v.astype(np.float64) * scale + np.asarray(center, np.float64)).astype(np.float32), f)
     print(f"wrote {args.out}: {rec['vertices']} vertices (requested {args.vertices}), {rec['faces']} faces, "
           f"{rec['components']} components, watertight {rec['watertight']}, {rec['seconds']:.2f} s; "

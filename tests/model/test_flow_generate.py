@@ -168,7 +168,8 @@ def test_remesh_writes_back_in_input_units(tmp_path):
     v, f = tetrahedron()
     src = write_obj(tmp_path / "in.obj", v * 10.0 + 5.0, f)  # extent 10, min corner 5
     out = tmp_path / "out.obj"
-    rc = main(["remesh", src, "--vae", vae, "--latent", latent, "--vertices", "30", "--steps", "2", "--out", str(out)])
+    rc = main(["remesh", src, "--vae", vae, "--latent", latent, "--vertices", "30", "--steps", "2", "--metric-points", "2000",
+               "--out", str(out)])
     if rc == 0:
         rv, rf, _ = read_obj(out.read_bytes())
         assert len(rf) > 0
