@@ -172,6 +172,8 @@ _END = object()
 
 def make_executor(workers: int | None, scheduler: str | None, worker_setup: Callable[[], None] | None = None):
     """--workers 0 runs in this process; otherwise Dask (LocalCluster or --scheduler)."""
+    if workers is not None and workers < 0:
+        raise ValueError(f"workers must be >= 0 (got {workers}); a LocalCluster of {workers} workers never starts")
     if scheduler is None and workers == 0:
         return LocalExecutor()
     return DaskExecutor(n_workers=workers, scheduler=scheduler, worker_setup=worker_setup)
