@@ -75,7 +75,7 @@ def build_report(out_dir: str, html_path: str, options: ReportOptions = ReportOp
         _fidelity(assets, manifest, gallery, oracle),
         _extremes(assets, options),
         _gallery_section(gallery, options, assets.known("oracle_face_recall")),
-        _run(manifest, out_dir),
+        _run(manifest),
     ]
     title = f"Curation report · {os.path.basename(os.path.abspath(out_dir))}"
     subtitle = (f"{esc(out_dir)} · {len(assets):,} assets · built "
@@ -343,7 +343,7 @@ def _gallery_section(gallery: list[GalleryItem], options: ReportOptions, recorde
     return page.section("Gallery", note + '<div class="gallery">' + "".join(figs) + "</div>", "gallery")
 
 
-def _run(manifest: dict, out_dir: str) -> str:
+def _run(manifest: dict) -> str:
     if not manifest:
         return page.section("Run", f'<p class="error">{esc(layout.MANIFEST_FILE)} is missing: the run did not finish.</p>', "run")
     facts = [["code version", f"<code>{esc(manifest.get('code_version', '?'))}</code>"],

@@ -163,6 +163,17 @@ def test_a_normalize_only_run_reports_without_a_gallery_or_oracle(tmp_path):
     assert all(png.startswith(b"\x89PNG") for png in _images(doc))
 
 
+def test_an_unreadable_shard_loses_its_pictures_not_the_report(run, tmp_path):
+    broken = _copy(run, tmp_path / "broken")
+    for shard in (broken / "shards").iterdir():
+        shard.write_bytes(b"not parquet")
+    doc_path = tmp_path / "b.html"
+    info = build_report(str(broken), str(doc_path), SMALL)
+    doc = doc_path.read_text()
+    assert info["gallery"] >= SMALL.sample and doc.count("could not draw:") == info["gallery"]
+    assert "Slowest and largest" in doc and "Topology" in doc
+
+
 def test_cli_writes_the_report_and_names_a_bad_folder(run, tmp_path, capsys):
     out = tmp_path / "cli.html"
     assert main(["report", str(run), "--out", str(out), "--sample", "1", "--worst", "0", "--oracle-points", "2000"]) == 0
