@@ -29,7 +29,7 @@ import pyarrow.parquet as pq  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from pipeline.eval.fidelity import figures  # noqa: E402
+from pipeline.eval.fidelity import figures, vertex_map_of  # noqa: E402
 from pipeline.format import schema as fmt  # noqa: E402
 from pipeline.format.codec import SampleConfig, sample_row, warm_up  # noqa: E402
 from pipeline.geometry.labels import vertex_octree  # noqa: E402
@@ -69,9 +69,9 @@ def main() -> None:
         row, dt = _cpu(sample_row, m["asset_id"], v, f, m["center"], m["scale"], config)
         t_sample += dt
         t = time.process_time()
-        vm = vertex_octree(v, config.base_resolution, config.levels).vertex_map
-        figures(f, vm, fmt.from_blob(row["vertex_voxels"], "<u2", 3).astype(np.int64), fmt.from_blob(row["edges"], "<i4", 2),
-                config.base_resolution << config.levels)
+        res = config.base_resolution << config.levels
+        finest = fmt.from_blob(row["vertex_voxels"], "<u2", 3).astype(np.int64)
+        figures(f, vertex_map_of(v, finest, res), finest, fmt.from_blob(row["edges"], "<i4", 2), res)
         t_fid += time.process_time() - t
         perm = rng.permutation(len(v))
         inv = np.empty_like(perm)

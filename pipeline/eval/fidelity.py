@@ -21,9 +21,9 @@ import numpy as np
 
 from pipeline.format import schema as fmt
 from pipeline.geometry.faces import DEFAULT_FACE_RULE, face_set
-from pipeline.geometry.labels import vertex_octree, voxel_centers
+from pipeline.geometry.labels import linear_keys, quantize, voxel_centers
 
-__all__ = ["FIDELITY_KEYS", "FIDELITY_VERSION", "figures", "figures_from_row", "sample_row_and_figures"]
+__all__ = ["FIDELITY_KEYS", "FIDELITY_VERSION", "figures", "figures_from_row", "sample_row_and_figures", "vertex_map_of"]
 
 FIDELITY_KEYS = ("oracle_face_recall", "oracle_face_precision", "collision_rate", "max_faces_per_edge")
 FIDELITY_VERSION = 1  # bump when the figures' definition changes (part of the sample stage's key)
@@ -78,7 +78,7 @@ def figures(faces: np.ndarray, vertex_map: np.ndarray, vertex_voxels: np.ndarray
     is_face = np.zeros(len(fs.candidates), dtype=np.bool_)
     start = np.zeros(n_merged + 1, dtype=np.int64)
     np.cumsum(np.bincount(fs.candidates[:, 0], minlength=n_merged), out=start[1:])
-    found = _match(np.asarray(faces, dtype=np.int64), vm, fs.candidates, start, fs.kept, is_face)
+    found = _match(np.ascontiguousarray(faces), vm, fs.candidates, start, fs.kept, is_face)
     if found < 0:
         raise ValueError("labels inconsistent with the mesh: a mapped face is not a 3-cycle of the edges")
     correct = int((is_face & fs.kept).sum())
@@ -89,14 +89,20 @@ def figures(faces: np.ndarray, vertex_map: np.ndarray, vertex_voxels: np.ndarray
             "max_faces_per_edge": fs.max_faces_per_edge}
 
 
+def vertex_map_of(vertices: np.ndarray, finest: np.ndarray, resolution: int) -> np.ndarray:
+    """(N,) int64 row of each vertex (N, 3) among the sorted finest voxels (n_L, 3) of its labels: the
+    ``vertex_octree(...).vertex_map`` of the sample stage, found by binary search (no sort)."""
+    keys = linear_keys(finest, resolution)
+    return np.searchsorted(keys, linear_keys(quantize(vertices, resolution), resolution))
+
+
 def figures_from_row(row: dict, rule: str = DEFAULT_FACE_RULE) -> dict:
     """``figures`` of a stored shard row (``pipeline.format.SHARD_SCHEMA``)."""
     vertices, faces = fmt.decode_mesh_row(row)
     levels, base = int(row["levels"]), int(row["base_resolution"])
     finest = fmt.from_blob(row["vertex_voxels"], "<u2", 3).astype(np.int64)
     edges = fmt.from_blob(row["edges"], "<i4", 2)
-    vertex_map = vertex_octree(vertices, base, levels).vertex_map
-    return figures(faces, vertex_map, finest, edges, base << levels, rule)
+    return figures(faces, vertex_map_of(vertices, finest, base << levels), finest, edges, base << levels, rule)
 
 
 def sample_row_and_figures(asset_id: str, vertices: np.ndarray, faces: np.ndarray, center, scale: float,
@@ -106,7 +112,6 @@ def sample_row_and_figures(asset_id: str, vertices: np.ndarray, faces: np.ndarra
     from pipeline.format.codec import sample_row
 
     row = sample_row(asset_id, vertices, faces, center, scale, config)
-    levels, base = config.levels, config.base_resolution
-    vertex_map = vertex_octree(vertices, base, levels).vertex_map
+    res = config.base_resolution << config.levels
     finest = fmt.from_blob(row["vertex_voxels"], "<u2", 3).astype(np.int64)
-    return row, figures(faces, vertex_map, finest, fmt.from_blob(row["edges"], "<i4", 2), base << levels)
+    return row, figures(faces, vertex_map_of(vertices, finest, res), finest, fmt.from_blob(row["edges"], "<i4", 2), res)

@@ -74,75 +74,88 @@ def _graph(u, v, n):
 
 
 @numba.njit(cache=True)
-def _common_above(up, col, u, v, out, pos):
-    """Write (u, v, w) for every w > v adjacent to both u and v (u < v); return the new pos (only
-    count when ``out`` is empty). Walks the shorter list, binary-searches the longer."""
-    a0, a1, b0, b1 = up[u], up[u + 1], up[v], up[v + 1]
-    lo = a0  # skip u's neighbours <= v
-    hi = a1
+def _sorted_pairs(u, v):
+    """Every pair u < v, and the pairs strictly increasing in (u, v) order."""
+    for i in range(u.shape[0]):
+        if u[i] >= v[i] or (i > 0 and (u[i] < u[i - 1] or (u[i] == u[i - 1] and v[i] <= v[i - 1]))):
+            return False
+    return True
+
+
+@numba.njit(cache=True)
+def _find(col, lo, hi, x):
+    """Position of x in the sorted col[lo:hi], or -1."""
+    end = hi
     while lo < hi:
         mid = (lo + hi) // 2
-        if col[mid] <= v:
+        if col[mid] < x:
             lo = mid + 1
         else:
             hi = mid
-    a0 = lo
-    if a1 - a0 > b1 - b0:
-        a0, a1, b0, b1 = b0, b1, a0, a1
-    for i in range(a0, a1):
-        w = col[i]
-        lo, hi = b0, b1
-        while lo < hi:
-            mid = (lo + hi) // 2
-            if col[mid] < w:
-                lo = mid + 1
-            else:
-                hi = mid
-        if lo < b1 and col[lo] == w:
-            if out.shape[0] > 0:
-                out[pos, 0], out[pos, 1], out[pos, 2] = u, v, w
-            pos += 1
-    return pos
+    return lo if lo < end and col[lo] == x else -1
 
 
 @numba.njit(cache=True)
-def _cycles(up, col, out):
-    """Every 3-cycle u < v < w of the graph in upper CSR form, in lexicographic order."""
+def _cycles(up, col, tri, slots, counts):
+    """Every 3-cycle u < v < w of the graph in upper CSR form (edge e = (u, col[e])), in
+    lexicographic order, into ``tri``, with the edge index of each side (uv, vw, uw) in ``slots`` and
+    the triangles per edge added to ``counts``. Returns the number of 3-cycles; when that exceeds the
+    rows of ``tri`` only the count is complete (call again with more room). Walks the shorter of the
+    two neighbour lists and binary-searches the longer."""
     pos = 0
+    room = tri.shape[0]
     for u in range(up.shape[0] - 1):
         for e in range(up[u], up[u + 1]):
-            pos = _common_above(up, col, u, col[e], out, pos)
+            v = col[e]
+            a0, a1, b0, b1 = e + 1, up[u + 1], up[v], up[v + 1]  # u's neighbours above v; v's above v
+            if a1 - a0 < 16 and b1 - b0 < 16:  # mesh graphs: short lists, merge them
+                x, y = a0, b0
+                while x < a1 and y < b1:
+                    if col[x] < col[y]:
+                        x += 1
+                    elif col[y] < col[x]:
+                        y += 1
+                    else:
+                        if pos < room:
+                            tri[pos, 0], tri[pos, 1], tri[pos, 2] = u, v, col[x]
+                            slots[pos, 0], slots[pos, 1], slots[pos, 2] = e, y, x
+                            counts[e] += 1
+                            counts[y] += 1
+                            counts[x] += 1
+                        pos += 1
+                        x += 1
+                        y += 1
+                continue
+            short = a1 - a0 <= b1 - b0
+            s0, s1 = (a0, a1) if short else (b0, b1)
+            l0, l1 = (b0, b1) if short else (a0, a1)
+            for x in range(s0, s1):
+                y = _find(col, l0, l1, col[x])
+                if y >= 0:
+                    if pos < room:
+                        i, k = (x, y) if short else (y, x)
+                        tri[pos, 0], tri[pos, 1], tri[pos, 2] = u, v, col[x]
+                        slots[pos, 0], slots[pos, 1], slots[pos, 2] = e, k, i
+                        counts[e] += 1
+                        counts[k] += 1
+                        counts[i] += 1
+                    pos += 1
     return pos
 
 
-def _three_cycles(up: np.ndarray, col: np.ndarray) -> np.ndarray:
-    """(T, 3) int64 3-cycles, rows i < j < k, lexicographic (same as ``reconstruct.triangles_from_edges``)."""
-    count = _cycles(up, col, np.zeros((0, 3), dtype=np.int64))
-    out = np.empty((count, 3), dtype=np.int64)
-    _cycles(up, col, out)
-    return out
-
-
-@numba.njit(cache=True)
-def _slots(tri, up, col):
-    """(T, 3) index of each side (ab, bc, ac) of each sorted triangle among the edges, and the number
-    of triangles on each edge (E,)."""
-    slots = np.empty((tri.shape[0], 3), dtype=np.int64)
-    counts = np.zeros(col.shape[0], dtype=np.int64)
-    for t in range(tri.shape[0]):
-        for k in range(3):
-            a = tri[t, 0] if k != 1 else tri[t, 1]
-            b = tri[t, 1] if k == 0 else tri[t, 2]
-            lo, hi = up[a], up[a + 1]
-            while lo < hi:
-                mid = (lo + hi) // 2
-                if col[mid] < b:
-                    lo = mid + 1
-                else:
-                    hi = mid
-            slots[t, k] = lo
-            counts[lo] += 1
-    return slots, counts
+def _three_cycles(up: np.ndarray, col: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(T, 3) int64 3-cycles, rows i < j < k, lexicographic (the rows of
+    ``reconstruct.triangles_from_edges``), (T, 3) edge index of their sides (ij, jk, ik), and the
+    number of triangles on each edge (E,)."""
+    room = 2 * len(col) + 16  # a surface mesh has about 2E/3 triangles; dense graphs take a second pass
+    while True:
+        tri = np.empty((room, 3), dtype=np.int64)
+        slots = np.empty((room, 3), dtype=np.int64)
+        counts = np.zeros(len(col), dtype=np.int64)
+        n = _cycles(up, col, tri, slots, counts)
+        if n <= room:
+            return tri[:n], slots[:n], counts
+        room = n
 
 
 @numba.njit(cache=True)
@@ -232,22 +245,20 @@ def face_set(edges: np.ndarray, vertices: np.ndarray, rule: str = DEFAULT_FACE_R
     e = np.asarray(edges)
     if e.size and (e.ndim != 2 or e.shape[1] != 2 or not np.issubdtype(e.dtype, np.integer)):
         raise ValueError(f"edges must be an integer array of shape (E, 2), got {e.dtype} {e.shape}")
-    e = e.reshape(-1, 2).astype(np.int64)
-    if not (e[:, 0] < e[:, 1]).all():
-        e = np.sort(e, axis=1)
-    if len(e) and (e[:, 0].min() < 0 or e[:, 1].max() >= n):
+    e = e.reshape(-1, 2).astype(np.int64, copy=False)
+    u, v = e[:, 0], e[:, 1]
+    if not _sorted_pairs(u, v):
+        e = np.sort(e, axis=1)  # label edges come as sorted unique i < j pairs; anything else is cleaned here
+        e = e[e[:, 0] != e[:, 1]]
+        keys = sorted_unique(e[:, 0] * n + e[:, 1]) if len(e) else np.zeros(0, dtype=np.int64)
+        u, v = keys // max(n, 1), keys % max(n, 1)
+    if len(u) and (u.min() < 0 or v.max() >= n):
         raise ValueError(f"edge indices must lie in [0, {n})")
-    e = e[e[:, 0] != e[:, 1]]
-    keys = e[:, 0] * n + e[:, 1]
-    if len(keys) > 1 and not (keys[1:] > keys[:-1]).all():  # label edges come sorted and unique
-        keys = sorted_unique(keys)
-    up, sym, nbr = _graph(keys // n, keys % n, n)
-    col = keys % n
-    t64 = _three_cycles(up, col)
+    up, sym, nbr = _graph(u, v, n)
+    t64, slots, counts = _three_cycles(up, np.ascontiguousarray(v))
     tri = t64.astype(np.int32)
     if len(tri) == 0:
         return FaceSet(tri, tri, np.zeros(0, dtype=bool), 0)
-    slots, counts = _slots(t64, up, col)
     if rule == "cycles":
         return FaceSet(tri, tri, np.ones(len(tri), dtype=bool), int(counts.max()))
     kind = _cap_kind(t64, slots, counts, sym, nbr, np.asarray(vertices, dtype=np.float64), float(flatness))

@@ -7,7 +7,7 @@ import pytest
 
 from conftest import SAMPLE_CORPUS
 from pipeline.cli import main
-from pipeline.eval.fidelity import FIDELITY_KEYS, figures, figures_from_row
+from pipeline.eval.fidelity import FIDELITY_KEYS, figures, figures_from_row, vertex_map_of
 from pipeline.eval.metrics import face_recall_precision
 from pipeline.format import layout
 from pipeline.geometry.faces import FACE_RULES, mesh_from_labels
@@ -51,6 +51,7 @@ def test_figures_recorded_for_every_ok_asset_and_equal_the_oracle_definition(run
         q = np.frombuffer(row["vertex_voxels"], "<u2").reshape(-1, 3).astype(np.int64)
         e = np.frombuffer(row["edges"], "<i4").reshape(-1, 2)
         res = row["base_resolution"] << row["levels"]
+        np.testing.assert_array_equal(vertex_map_of(v, q, res), vm)
         for rule in FACE_RULES:
             _, rebuilt = mesh_from_labels(q, e, res, rule)
             ref = face_recall_precision(rebuilt, vm[f])
