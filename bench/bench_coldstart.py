@@ -3,9 +3,10 @@ kernel compiled) against the first asset after ``python -m pipeline.run.warmup``
 
     .venv/bin/python bench/bench_coldstart.py [--asset PATH] [--points K]
 
-Each figure comes from a new Python process with its own ``LATO_CACHE_DIR`` (a temporary folder);
-imports (what a worker's set-up does: ``preload``) are timed apart from the asset (load, clean,
-sample + labels). Target: first asset after set-up < 1 s.
+Each figure comes from a new Python process with its own ``LATO_CACHE_DIR`` (a temporary folder).
+Set-up is what a worker does before its first task (``preload``: imports, and every numba kernel
+loaded from the cache, or compiled when the cache is empty), timed apart from the assets (load,
+clean, sample + labels). Wall and CPU seconds are printed, the CPU may be shared. Target: first asset after set-up < 1 s.
 """
 
 from __future__ import annotations
@@ -22,21 +23,21 @@ ASSET = os.path.join(REPO, "manifests", "sample_corpus", "glb", "bevy_Fox.glb")
 
 _CHILD = r"""
 import sys, time
-t0 = time.perf_counter()
+t0, c0 = time.perf_counter(), time.process_time()
 import pipeline
 from pipeline.format.codec import SampleConfig, sample_row
 from pipeline.geometry.clean import clean_and_normalize
 from pipeline.io.load import load_asset
 from pipeline.run.normalize import preload
-preload()  # what a worker does at start (trimesh, pymeshlab, manifold3d imports), before its first asset
-t1 = time.perf_counter()
+preload()  # a worker's set-up: imports, and every numba kernel loaded from the cache (compiled when empty)
+t1, c1 = time.perf_counter(), time.process_time()
 def one():
     raw = load_asset(sys.argv[1], max_bytes=1 << 30)
     m = clean_and_normalize(raw.vertices, raw.faces)
     sample_row("bench", m.vertices, m.faces, m.center, m.scale, SampleConfig(n_points=int(sys.argv[2])))
 one(); t2 = time.perf_counter()
 one(); t3 = time.perf_counter()
-print(f"{t1 - t0:.2f} {t2 - t1:.2f} {t3 - t2:.2f}")
+print(f"{t1 - t0:.2f} {c1 - c0:.2f} {t2 - t1:.2f} {t3 - t2:.2f}")
 """
 
 
@@ -63,9 +64,10 @@ def main() -> None:
     finally:
         shutil.rmtree(cache, ignore_errors=True)
     print(f"asset {os.path.basename(args.asset)}, K = {args.points:,}; fresh process each")
-    print(f"{'':28s} {'imports s':>10s} {'first asset s':>14s} {'second asset s':>15s}")
-    print(f"{'cold (empty kernel cache)':28s} {cold[0]:10.2f} {cold[1]:14.2f} {cold[2]:15.2f}")
-    print(f"{'after warmup (cache filled)':28s} {warm[0]:10.2f} {warm[1]:14.2f} {warm[2]:15.2f}")
+    print(f"load average {os.getloadavg()[0]:.2f}")
+    print(f"{'':28s} {'set-up s':>9s} {'set-up CPU s':>13s} {'first asset s':>14s} {'second asset s':>15s}")
+    for name, t in (("cold (empty kernel cache)", cold), ("after warmup (cache filled)", warm)):
+        print(f"{name:28s} {t[0]:9.2f} {t[1]:13.2f} {t[2]:14.2f} {t[3]:15.2f}")
 
 
 if __name__ == "__main__":
