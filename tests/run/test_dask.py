@@ -97,12 +97,12 @@ def test_real_cluster_survives_a_killed_worker_and_a_hanging_asset(tmp_path):
         client = distributed.Client(address, timeout=60)
         client.wait_for_workers(2, timeout=60)
 
-        # an asset that takes far longer than --timeout: 1.5M OBJ faces through the Python reader
+        # an asset that takes far longer than --timeout: 4M OBJ faces through the Python reader
         # (a FIFO buffer no longer hangs: the resolver refuses anything but a regular file)
         hang = tmp_path / "hang"
         hang.mkdir()
         with open(hang / "scene.obj", "w") as fh:
-            fh.write("v 0 0 0\nv 1 0 0\nv 0 1 0\n" + "f 1 2 3\n" * 1_500_000)
+            fh.write("v 0 0 0\nv 1 0 0\nv 0 1 0\n" + "f 1 2 3\n" * 4_000_000)
         inputs = [str(SAMPLE_MANIFEST), str(hang / "scene.obj")]
 
         ref = tmp_path / "ref"
