@@ -115,18 +115,16 @@ def test_mesh_from_labels_matches_reconstruct_for_cycles():
     np.testing.assert_array_equal(f1, f2)
 
 
-def test_bundled_corpus_meets_the_target():
-    """Precision p10 >= 0.995 with recall p10 within 0.001 of raw 3-cycles (the issue's target), on the
-    labels of every loadable bundled mesh (default R = 128, L = 3)."""
+def _corpus_figures(folder):
+    """{rule: (A, 2) recall, precision} over every loadable mesh under ``folder`` (R = 128, L = 3)."""
     from pipeline.errors import AssetError
     from pipeline.eval.fidelity import figures
     from pipeline.geometry.clean import clean_and_normalize
     from pipeline.geometry.labels import merged_topology, vertex_octree
-    from pipeline.io.load import load_asset
+    from pipeline.io.load import MESH_EXTENSIONS, load_asset
 
     res = {r: [] for r in FACE_RULES}
-    paths = sorted(p for p in glob.glob(str(SAMPLE_CORPUS / "*" / "**" / "*.*"), recursive=True)
-                   if p.lower().endswith((".glb", ".gltf", ".obj", ".ply", ".stl", ".off")))
+    paths = sorted(p for p in glob.glob(str(folder / "**" / "*.*"), recursive=True) if p.lower().endswith(MESH_EXTENSIONS))
     for p in paths:
         try:
             raw = load_asset(p, max_bytes=1 << 30)
@@ -142,8 +140,27 @@ def test_bundled_corpus_meets_the_target():
         for r in FACE_RULES:
             fg = figures(m.faces, octree.vertex_map, octree.vertex_voxels[-1], edges, 1024, r)
             res[r].append((fg["oracle_face_recall"], fg["oracle_face_precision"]))
-    assert len(res["caps"]) >= 12
-    raw, caps = np.array(res["cycles"]), np.array(res["caps"])
+    return {r: np.array(v) for r, v in res.items()}
+
+
+def test_bundled_corpus_meets_the_target():
+    """Precision p10 >= 0.995 with recall p10 within 0.001 of raw 3-cycles (the issue's target), on the
+    labels of every loadable bundled mesh (default R = 128, L = 3)."""
+    res = _corpus_figures(SAMPLE_CORPUS)
+    raw, caps = res["cycles"], res["caps"]
+    assert len(caps) >= 12
     assert np.percentile(caps[:, 1], 10) >= 0.995
     assert np.percentile(caps[:, 0], 10) >= np.percentile(raw[:, 0], 10) - 0.001
     assert np.percentile(raw[:, 1], 10) < 0.99  # raw 3-cycles miss the target: the test can fail
+
+
+@pytest.mark.slow
+def test_shared_corpus_trade_off(corpus):
+    """On the whole shared corpus: recall p10 within 0.001 of raw 3-cycles, precision p10 up by at
+    least 0.03 (0.935 -> 0.976 measured; the 0.995 target is out of reach there, README Figures)."""
+    res = _corpus_figures(corpus)
+    raw, caps = res["cycles"], res["caps"]
+    assert len(caps) >= 40
+    assert np.percentile(caps[:, 0], 10) >= np.percentile(raw[:, 0], 10) - 0.001
+    assert np.percentile(caps[:, 1], 10) >= np.percentile(raw[:, 1], 10) + 0.03
+    assert (caps[:, 0] >= raw[:, 0] - 0.001).all()  # no asset loses more than 0.1% of its faces
