@@ -208,7 +208,8 @@ def run(inputs: list[str], out_dir: str, config: RunConfig, executor=None, *, re
         _run_stage(executor, normalize_task, todo, lambda r: r.work_key, norm_stage, (norm_stage, config.normalize),
                    lambda r, reason: _died_record(r, reason), "normalize", progress)
     records = [{**{k: getattr(r, k) for k in REF_FIELDS}, **(norm_stage.record(r.work_key) if r.work_key not in banned
-               else {"status": AssetStatus.FILTERED, "reason": banned[r.work_key]})} for r in refs]
+               else {"status": AssetStatus.FILTERED, "reason": banned[r.work_key],  # never read: no byte hash
+                     "asset_id": r.asset_id or "unread-" + name_hash(r.path)[:24]})} for r in refs]
     for r, ref in zip(records, refs):
         r["_key"] = ref.work_key
     mark_duplicates(records)

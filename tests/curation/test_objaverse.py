@@ -147,3 +147,17 @@ def test_attribution_lists_every_ok_asset(objaverse_root, tmp_path, ext):
         assert rows[0]["name"] == "Model 0 | test"
     else:
         assert "Model 0 \\| test" in text  # a '|' in a name does not break the table
+
+
+def test_licence_filtered_files_are_never_read_and_keep_distinct_ids(tmp_path):
+    manifest = tmp_path / "m.jsonl"
+    rows = [{"path": str(SAMPLE_CORPUS / "glb/trimesh_nested.glb"), "license": "GPL-3.0"},
+            {"path": str(SAMPLE_CORPUS / "stl/trimesh_soup.stl"), "license": "GPL-3.0"},
+            {"path": str(SAMPLE_CORPUS / "obj/trimesh_chair_model24765.obj"), "license": "CC0"}]
+    manifest.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    out = tmp_path / "out"
+    assert main(["normalize", str(manifest), "--out", str(out), "--quiet", "--licenses", "cc0-1.0"]) == 0
+    recs = layout.read_assets(str(out))
+    assert [r["status"] for r in recs] == ["filtered", "filtered", "ok"]
+    assert recs[0]["asset_id"] != recs[1]["asset_id"] and recs[0]["asset_id"].startswith("unread-")
+    assert all(r["reason"].startswith("licence: 'GPL-3.0'") for r in recs[:2])
