@@ -131,14 +131,21 @@ def sample_task(batch: list[tuple], meshes: StageDir, stage: StageDir, config: S
     from pipeline.errors import AssetError
     from pipeline.eval.fidelity import sample_row_and_figures
     from pipeline.format.codec import row_stats
+    from pipeline.format.rowcheck import check_mesh_row
 
     preload()
     warm_up()
     rows, entries = [], []
     for asset_id, mesh_entry in batch:
         start = time.perf_counter()
-        mesh = meshes.read_piece_row(mesh_entry)
-        vertices, faces = fmt.decode_mesh_row(mesh)
+        try:
+            mesh = meshes.read_piece_row(mesh_entry)
+            vertices, faces = check_mesh_row(mesh)  # a damaged piece is this asset's named failure, not a crash
+        except (OSError, ValueError, KeyError, IndexError) as err:
+            entries.append({"k": asset_id, "r": {"status": AssetStatus.FAILED, "reason": f"sample stage: cannot read "
+                            f"its normalized mesh ({meshes.name}/{mesh_entry.get('p')}): {err}",
+                            "sample_seconds": round(time.perf_counter() - start, 4)}})
+            continue
         try:
             row, figures = run_guarded(sample_row_and_figures, asset_id, vertices, faces, mesh["center"], mesh["scale"],
                                        config, limits=normalize.limits())

@@ -200,3 +200,16 @@ def test_verify_refuses_tampered_manifests_without_blocking(tmp_path, capsys, ta
     path.write_text(json.dumps(manifest))
     assert main(["verify", str(out)]) == 1
     assert needle in capsys.readouterr().out
+
+
+def test_a_damaged_mesh_piece_fails_that_asset_with_a_reason(tmp_path):
+    out = tmp_path / "out"
+    assert main(["normalize", *map(str, FEW[:2]), "--out", str(out), "--quiet"]) == 0
+    piece = sorted((out / "_work").glob("normalize-*/pieces/*.parquet"))[0]
+    table = pq.read_table(piece)
+    bad = table.to_pylist()
+    bad[0]["faces"] = bad[0]["faces"][:-4]  # a blob no longer a whole number of faces
+    pq.write_table(__import__("pyarrow").Table.from_pylist(bad, schema=table.schema), piece, row_group_size=1)
+    assert shards(out) == 0
+    reasons = [r["reason"] for r in pq.read_table(out / "assets.parquet").to_pylist() if r["status"] == "failed"]
+    assert len(reasons) == 1 and "cannot read its normalized mesh" in reasons[0] and "'faces'" in reasons[0]
