@@ -45,6 +45,7 @@ class VAEConfig:
     asl_gamma_neg: float = 4.0
     asl_gamma_pos: float = 0.0         # the paper; the released code uses 1
     asl_clip: float = 0.0              # probability margin for negatives; the released code uses 0.05
+    prune_balanced: bool = False       # pruning BCE with positives and negatives weighing half each (per item)
     kl_weight: float = 1e-6
     prune_weight: float = 1.0
     vertex_weight: float = 1.0

@@ -17,7 +17,7 @@ from torch import nn
 from lato_model.configs import VAEConfig
 from lato_model.models.vae_blocks import (ConnectionHead, PruneHead, TVoxelEncoder, UpsampleRefine, subset,
                                           swin_blocks)
-from lato_model.models.vae_losses import asymmetric_loss, bce, item_mean, kl_divergence
+from lato_model.models.vae_losses import asymmetric_loss, balanced_item_mean, bce, item_mean, kl_divergence
 from lato_model.sparse import AbsolutePositionEmbedder, SparseTensor, linear_keys, segment_mean
 
 
@@ -111,7 +111,7 @@ class TVoxelVAE(nn.Module):
             raise ValueError("vertex_voxels_0 has a voxel that is not an active voxel (batch contract broken)")
         target0 = torch.zeros(len(z), device=rows0.device)
         target0[rows0] = 1.0
-        terms = {"prune_0": item_mean(bce(self.prune0(h.feats), target0), z.batch, nb)}
+        terms = {"prune_0": self._prune_loss(self.prune0(h.feats), target0, z.batch, nb)}
         parents = SparseTensor(h.coords[rows0], h.feats[rows0], h.resolution, h.batch_size, check=False)
         ctx = self.context(z)
         for lvl, stage in enumerate(self.stages, start=1):
@@ -119,7 +119,7 @@ class TVoxelVAE(nn.Module):
             masks = batch[f"child_masks_{lvl - 1}"].to(torch.long)
             target = ((masks[parent] >> bits) & 1).to(logits.dtype)
             if lvl < cfg.levels:
-                terms[f"prune_{lvl}"] = item_mean(bce(logits, target), children.batch, nb)
+                terms[f"prune_{lvl}"] = self._prune_loss(logits, target, children.batch, nb)
             else:
                 asl = asymmetric_loss(logits, target, cfg.asl_gamma_neg, cfg.asl_gamma_pos, cfg.asl_clip)
                 terms["vertex"] = item_mean(asl, children.batch, nb)
@@ -136,6 +136,12 @@ class TVoxelVAE(nn.Module):
         terms["loss"] = (cfg.prune_weight * terms["prune"] + cfg.vertex_weight * terms["vertex"]
                          + cfg.connection_weight * terms["connection"] + cfg.kl_weight * terms["kl"])
         return terms
+
+    def _prune_loss(self, logits, target, item, nb):
+        loss = bce(logits, target)
+        if self.cfg.prune_balanced:
+            return balanced_item_mean(loss, target, item, nb)
+        return item_mean(loss, item, nb)
 
     @torch.no_grad()
     def decode(self, z: SparseTensor, prune_threshold: float | None = None,

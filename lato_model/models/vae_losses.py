@@ -20,6 +20,23 @@ def item_mean(values: torch.Tensor, item: torch.Tensor, n_items: int) -> torch.T
     return (sums / counts).mean()
 
 
+def balanced_item_mean(values: torch.Tensor, targets: torch.Tensor, item: torch.Tensor, n_items: int) -> torch.Tensor:
+    """Like :func:`item_mean`, but within each item the positives' mean and the negatives' mean
+    weigh half each (class-balanced; an item with one class only takes that class's mean). Recall at
+    the coarse levels matters more than precision: a missed parent loses all its vertices, while an
+    extra one is pruned a level below."""
+    pos = targets > 0.5
+    zeros = values.new_zeros(n_items)
+    s_pos = zeros.index_add(0, item, torch.where(pos, values, 0.0))
+    s_neg = zeros.index_add(0, item, torch.where(pos, 0.0, values))
+    n_pos = torch.bincount(item[pos], minlength=n_items).to(values.dtype)
+    n_neg = torch.bincount(item[~pos], minlength=n_items).to(values.dtype)
+    m_pos, m_neg = s_pos / n_pos.clamp(min=1), s_neg / n_neg.clamp(min=1)
+    both = (n_pos > 0) & (n_neg > 0)
+    per_item = torch.where(both, 0.5 * (m_pos + m_neg), m_pos + m_neg)
+    return per_item.mean()
+
+
 def asymmetric_loss(logits: torch.Tensor, targets: torch.Tensor, gamma_neg: float = 4.0, gamma_pos: float = 0.0,
                     clip: float = 0.0) -> torch.Tensor:
     """(N,) Asymmetric Loss (Ridnik et al. 2021) of (N,) logits against (N,) {0, 1} targets:

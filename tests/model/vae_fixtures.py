@@ -4,19 +4,20 @@ contract (/work/notes/batch_spec.md), so model tests do not depend on the shard 
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
 from pipeline.geometry import labels
 from pipeline.process import process_asset
 
 
-def box_mesh(n: int = 2, jitter: float = 0.0, seed: int = 0):
-    """A closed box surface gridded n x n per side, in [-0.45, 0.45]^3: (V, 3) float32, (F, 3) int32."""
+def box_mesh(n: int = 2, jitter: float = 0.0, seed: int = 0, half: float = 0.2):
+    """A closed box surface gridded n x n per side, in [-half, half]^3: (V, 3) float32, (F, 3) int32."""
     rng = np.random.default_rng(seed)
-    t = np.linspace(-0.45, 0.45, n + 1)
+    t = np.linspace(-half, half, n + 1)
     verts, faces = [], []
     for axis in range(3):
-        for side in (-0.45, 0.45):
+        for side in (-half, half):
             base = len(verts)
             for a in t:
                 for b in t:
@@ -34,6 +35,19 @@ def box_mesh(n: int = 2, jitter: float = 0.0, seed: int = 0):
     f = inv.reshape(-1)[np.array(faces)]
     f = f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])]
     return v.astype(np.float32).clip(-0.5, 0.5), f.astype(np.int32)
+
+
+def plate_mesh(n: int = 2, bump: float = 0.1, seed: int = 0):
+    """An open n x n grid plate in z ~ 0 with random vertex heights (+-bump): (V, 3) float32, (F, 3) int32.
+    Normalised to unit extent it covers about R^2 voxels of a grid R^3 (a box would cover 6 R^2)."""
+    rng = np.random.default_rng(seed)
+    t = np.linspace(-0.45, 0.45, n + 1)
+    x, y = np.meshgrid(t, t, indexing="ij")
+    v = np.stack([x.ravel(), y.ravel(), rng.uniform(-bump, bump, x.size)], 1)
+    i, j = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    v0 = (i * (n + 1) + j).ravel()
+    f = np.concatenate([np.stack([v0, v0 + n + 1, v0 + 1], 1), np.stack([v0 + 1, v0 + n + 1, v0 + n + 2], 1)])
+    return v.astype(np.float32), f.astype(np.int32)
 
 
 def make_item(vertices, faces, base_resolution: int = 16, levels: int = 1, n_points: int = 2048,
@@ -110,3 +124,39 @@ def collate(items: list[dict]) -> dict:
         cat(f"child_masks_{lvl}")
     cat("edges", f"vertex_voxels_{levels}"); cat("pairs", f"vertex_voxels_{levels}"); cat("pair_labels")
     return out
+
+
+def write_obj(path, vertices, faces):
+    with open(path, "w") as fh:
+        fh.writelines(f"v {float(x)!r} {float(y)!r} {float(z)!r}\n" for x, y, z in np.asarray(vertices, np.float64))
+        fh.writelines(f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in np.asarray(faces))
+    return str(path)
+
+
+@pytest.fixture(scope="session")
+def vae_run(tmp_path_factory):
+    """A ``lato shards`` run of three small plate meshes (K = 3000, stored at R = 32, L = 2; the tiny
+    config reads it at R = 16, L = 1 through the loader). Treat as read-only."""
+    from pipeline.cli import main
+
+    base = tmp_path_factory.getbasetemp()
+    out = base / "vae-run"
+    if (out / "manifest.json").exists():
+        return out
+    src = base / "vae-meshes"
+    src.mkdir(exist_ok=True)
+    paths = [write_obj(src / f"plate{i}.obj", *plate_mesh(n, 0.1, i)) for i, n in enumerate([2, 3, 4])]
+    rc = main(["shards", *paths, "--out", str(out), "--points", "3000", "--resolution", "32", "--levels", "2",
+               "--workers", "0", "--no-isolate", "--quiet"])
+    assert rc == 0
+    return out
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_torch_thread():
+    """Tiny models on a shared 2-core machine: one intra-op thread is several times faster than two
+    (no spinning against other processes). Restored after the module."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

@@ -1,0 +1,115 @@
+"""VAE training through the loader (tiny config): exact resume, checkpoints, 2-process DDP (gloo),
+and `lato reconstruct` writing real mesh files and metrics."""
+
+import json
+import socket
+
+import pytest
+import torch
+import torch.distributed as dist
+import torch.multiprocessing as mp
+
+from lato_model.configs import load_config
+from lato_model.train.common import DistInfo, load_checkpoint
+from lato_model.train.vae import load_run, train_vae
+from vae_fixtures import one_torch_thread, vae_run  # noqa: F401 (fixtures)
+
+TINY = dict(log_every=1, checkpoint_every=100)
+
+
+def _cfg(**kw):
+    return load_config("tiny", **{**TINY, **kw})
+
+
+def _state(model):
+    return {k: v.detach().clone() for k, v in model.state_dict().items()}
+
+
+def _close(a, b, tol=1e-5):
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=tol, atol=tol, msg=k)
+
+
+def _losses(run):
+    with open(run / "log.csv") as fh:
+        rows = [line.split(",") for line in fh.read().splitlines()]
+    col = rows[0].index("loss")
+    return [float(r[col]) for r in rows[1:]]
+
+
+def test_resume_is_exact(vae_run, tmp_path):
+    cfg = _cfg(batch_size=1)  # 3 assets: the stop falls mid-epoch
+    full = train_vae(str(vae_run), cfg, str(tmp_path / "a"), steps=4, show_progress=False)
+    train_vae(str(vae_run), cfg, str(tmp_path / "b"), steps=4, stop_after=2, show_progress=False)
+    payload = load_checkpoint(str(tmp_path / "b" / "checkpoint.pt"))
+    assert payload["step"] == 2 and payload["loader"]["sample_in_epoch"] == 2
+    resumed = train_vae(str(vae_run), cfg, str(tmp_path / "b"), steps=4, resume=True, show_progress=False)
+    _close(_state(full), _state(resumed))
+    assert _losses(tmp_path / "a") == pytest.approx(_losses(tmp_path / "b"), rel=1e-5)
+    model, payload = load_run(str(tmp_path / "b"))
+    assert payload["step"] == 4 and not model.training
+    _close(_state(model), _state(resumed))
+
+
+def _ddp_worker(rank, world, port, run, out):
+    dist.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank, world_size=world)
+    try:
+        torch.set_num_threads(1)
+        model = train_vae(run, _cfg(batch_size=1), out, steps=2, show_progress=False,
+                          dist_info=DistInfo(rank, world, 0, "cpu"))
+        gathered = [None] * world
+        dist.all_gather_object(gathered, {k: v.tolist() for k, v in model.state_dict().items()})
+        if rank == 0:
+            with open(f"{out}/weights.json", "w") as fh:
+                json.dump(gathered, fh)
+    finally:
+        dist.destroy_process_group()
+
+
+@pytest.mark.slow
+def test_ddp_two_processes_match_one(vae_run, tmp_path):
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    out = tmp_path / "ddp"
+    mp.spawn(_ddp_worker, args=(2, port, str(vae_run), str(out)), nprocs=2, join=True)
+    w0, w1 = json.loads((out / "weights.json").read_text())
+    assert w0 == w1  # replicas in step
+    single = train_vae(str(vae_run), _cfg(batch_size=2), str(tmp_path / "one"), steps=2, show_progress=False)
+    assert _losses(out) == pytest.approx(_losses(tmp_path / "one"), rel=1e-4)  # same global batches
+    _close({k: torch.tensor(v) for k, v in w0.items()}, _state(single), tol=1e-4)
+
+
+def test_reconstruct_writes_meshes_and_metrics(vae_run, tmp_path):
+    import trimesh
+
+    from pipeline.cli import main
+
+    run = tmp_path / "run"
+    train_vae(str(vae_run), _cfg(), str(run), steps=2, show_progress=False)
+    out = tmp_path / "rec"
+    assert main(["reconstruct", str(run), "--manifest", str(vae_run), "--out", str(out), "--limit", "2",
+                 "--metric-points", "2000", "--quiet"]) == 0
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert len(rows) == 2
+    keys = {"asset_id", "mesh", "vertex_precision", "vertex_recall", "vertex_f1", "edge_precision", "edge_recall",
+            "edge_f1", "face_recall", "face_precision", "cd_l1", "cd_l2", "hd", "nc", "oracle_face_recall",
+            "oracle_cd_l1"}
+    for r in rows:
+        assert keys <= set(r)
+        assert r["oracle_face_recall"] > 0.5  # the labels' own rebuild is good on plates
+        mesh = trimesh.load(out / r["mesh"], force="mesh", process=False)
+        assert len(mesh.vertices) == r["n_vertices"]
+        if len(mesh.faces):
+            assert mesh.faces.max() < len(mesh.vertices)
+
+
+def test_corrupt_run_checkpoint_is_refused(vae_run, tmp_path):
+    from lato_model.train.common import CheckpointError
+
+    run = tmp_path / "run"
+    train_vae(str(vae_run), _cfg(), str(run), steps=1, show_progress=False)
+    data = (run / "checkpoint.pt").read_bytes()
+    (run / "checkpoint.pt").write_bytes(data[:1000])
+    with pytest.raises(CheckpointError, match="corrupt or truncated"):
+        load_run(str(run))
