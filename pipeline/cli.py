@@ -294,6 +294,79 @@ def _add_flow_commands(sub) -> None:
     p.set_defaults(func=cmd_remesh)
 # ---- end flows
 
+
+# ---- VAE (issue 10): heavy imports (torch, lato_model) stay inside the handlers
+
+
+def cmd_train_vae(args) -> int:
+    import torch
+
+    from lato_model.configs import load_config
+    from lato_model.train.vae import train_vae
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    cfg = load_config(args.config, steps=args.steps, batch_size=args.batch_size, lr=args.lr)
+    model = train_vae(args.manifest, cfg, args.out, steps=args.steps, resume=args.resume, seed=args.seed,
+                      num_workers=args.num_workers, device=args.device, show_progress=not args.quiet)
+    print(f"trained {cfg.name} VAE ({sum(p.numel() for p in model.parameters()):,} parameters); run in {args.out}")
+    return 0
+
+
+def cmd_reconstruct(args) -> int:
+    import torch
+
+    from lato_model.models.vae_reconstruct import reconstruct_run
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    summary = reconstruct_run(args.run, args.manifest, args.out, limit=args.limit, mesh_format=args.format,
+                              device=args.device, n_points=args.metric_points, show_progress=not args.quiet)
+    print(summary["table"])
+    print(f"wrote {summary['assets']} meshes and {summary['metrics']}")
+    return 0
+
+
+def _add_vae_commands(sub) -> None:
+    from lato_model.configs import available  # JSON files only: no torch at parser build time
+
+    p = sub.add_parser("train-vae", help="train the T-Voxel VAE on a manifest",
+                       description="Train the T-Voxel VAE from a `lato shards` run, read through the streaming loader. "
+                                   "Writes RUN/config.json, checkpoint.pt (model, optimiser, scheduler, RNG, loader "
+                                   "state) and log.csv; --resume continues exactly. Data-parallel: `torchrun "
+                                   "--nproc_per_node N -m pipeline.cli train-vae ...` (gloo on CPU, nccl on GPUs).")
+    p.add_argument("--manifest", required=True, metavar="M", help="manifest.json of a `lato shards` run (or its folder)")
+    p.add_argument("--config", default="compact",
+                   help=f"VAE config: one of {', '.join(available())}, or a .json path (default compact)")
+    p.add_argument("--out", required=True, metavar="RUN", help="run folder to write")
+    p.add_argument("--steps", type=int, default=None, help="optimiser steps in all (default: the config's)")
+    p.add_argument("--batch-size", type=int, default=None, help="assets per step per process (default: the config's)")
+    p.add_argument("--lr", type=float, default=None, help="peak learning rate (default: the config's)")
+    p.add_argument("--seed", type=int, default=0, help="weights and data-order seed (default 0)")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
+    p.add_argument("--num-workers", type=int, default=0, help="DataLoader worker processes (default 0)")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+    p.add_argument("--device", default=None, help="torch device (default: cuda:LOCAL_RANK when available, else cpu)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_train_vae)
+
+    p = sub.add_parser("reconstruct", help="encode and decode assets with a trained VAE; mesh files and metrics",
+                       description="Encode and decode each asset of a manifest with the VAE of RUN; write DIR/<asset>.obj "
+                                   "(or .glb) and DIR/metrics.jsonl (vertex/edge precision, recall, F1 against the labels "
+                                   "at the model's resolution; face recall/precision, CD-L1/L2, HD, NC against the clean "
+                                   "mesh; and the labels-only oracle's figures beside them).")
+    p.add_argument("run", metavar="RUN", help="run folder written by `lato train-vae`")
+    p.add_argument("--manifest", required=True, metavar="M")
+    p.add_argument("--out", required=True, metavar="DIR")
+    p.add_argument("--limit", type=int, default=None, help="first N assets only (manifest order)")
+    p.add_argument("--format", choices=("obj", "glb"), default="obj", help="mesh file format (default obj)")
+    p.add_argument("--metric-points", type=int, default=100_000, help="surface samples per mesh for CD/HD/NC (default 100,000)")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+    p.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_reconstruct)
+# ---- end VAE
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="lato", description="LATO-style mesh dataset pipeline.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -374,6 +447,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_show)
     _add_curation_commands(sub)
     _add_flow_commands(sub)
+    _add_vae_commands(sub)
     return parser
 
 
