@@ -7,8 +7,8 @@ For every clean mesh of a dataset folder (``DIR/meshes/*.parquet``), single thre
 machine may be shared; CPU time does not count time other processes hold the cores), after a
 warm-up: (a) ``codec.sample_row`` at K points (the sample stage's work), (b) what
 ``fidelity.sample_row_and_figures`` adds to it: the vertex map and ``fidelity.figures`` (the
-labels-only rebuild with the default face rule, matched against the clean faces). Prints the totals
-and (b)/(a) (target: at most 10%). Then the near-duplicate check: ``neardup.similarity`` of every
+labels-only rebuild with the default face rule, matched against the clean faces). Prints the best
+of ``--repeat`` totals of each and (b)/(a) (target: at most 10%). Then the near-duplicate check: ``neardup.similarity`` of every
 mesh with a re-exported copy of itself (vertices reordered, noise below the finest voxel), per asset.
 """
 
@@ -47,6 +47,7 @@ def main() -> None:
     ap.add_argument("dir", metavar="DIR")
     ap.add_argument("--points", type=int, default=819_200, help="K of the sample stage (default 819,200)")
     ap.add_argument("--limit", type=int, default=None, help="at most this many meshes")
+    ap.add_argument("--repeat", type=int, default=3, help="best of this many passes (default 3)")
     args = ap.parse_args()
     config = SampleConfig(n_points=args.points)
     warm_up()
@@ -60,28 +61,32 @@ def main() -> None:
     figures(f0, vertex_octree(v0, 128, 3).vertex_map, fmt.from_blob(r0["vertex_voxels"], "<u2", 3).astype(np.int64),
             fmt.from_blob(r0["edges"], "<i4", 2), 1024)
     similarity((v0, f0), (v0, f0))
-    t_sample = t_fid = t_sim = 0.0
-    rng = np.random.default_rng(0)
-    faces_total = 0
-    for m in meshes:
-        v, f = fmt.decode_mesh_row(m)
-        faces_total += len(f)
-        row, dt = _cpu(sample_row, m["asset_id"], v, f, m["center"], m["scale"], config)
-        t_sample += dt
-        t = time.process_time()
-        res = config.base_resolution << config.levels
-        finest = fmt.from_blob(row["vertex_voxels"], "<u2", 3).astype(np.int64)
-        figures(f, vertex_map_of(v, finest, res), finest, fmt.from_blob(row["edges"], "<i4", 2), res)
-        t_fid += time.process_time() - t
-        perm = rng.permutation(len(v))
-        inv = np.empty_like(perm)
-        inv[perm] = np.arange(len(v))
-        copy = ((v + rng.uniform(-0.3, 0.3, v.shape) / 1024)[perm], inv[f][:, ::-1])
-        s, dt = _cpu(similarity, (v, f), copy)
-        t_sim += dt
-        assert s >= 0.99, (m["asset_id"], s)
+    best_sample = best_fid = best_sim = float("inf")
+    for _ in range(args.repeat):  # best of N totals: the machine may be shared
+        t_sample = t_fid = t_sim = 0.0
+        rng = np.random.default_rng(0)
+        faces_total = 0
+        for m in meshes:
+            v, f = fmt.decode_mesh_row(m)
+            faces_total += len(f)
+            row, dt = _cpu(sample_row, m["asset_id"], v, f, m["center"], m["scale"], config)
+            t_sample += dt
+            t = time.process_time()
+            res = config.base_resolution << config.levels
+            finest = fmt.from_blob(row["vertex_voxels"], "<u2", 3).astype(np.int64)
+            figures(f, vertex_map_of(v, finest, res), finest, fmt.from_blob(row["edges"], "<i4", 2), res)
+            t_fid += time.process_time() - t
+            perm = rng.permutation(len(v))
+            inv = np.empty_like(perm)
+            inv[perm] = np.arange(len(v))
+            copy = ((v + rng.uniform(-0.3, 0.3, v.shape) / 1024)[perm], inv[f][:, ::-1])
+            s, dt = _cpu(similarity, (v, f), copy)
+            t_sim += dt
+            assert s >= 0.99, (m["asset_id"], s)
+        best_sample, best_fid, best_sim = min(best_sample, t_sample), min(best_fid, t_fid), min(best_sim, t_sim)
+    t_sample, t_fid, t_sim = best_sample, best_fid, best_sim
     n = len(meshes)
-    print(f"{n} meshes, {faces_total:,} faces, K = {args.points:,}, single thread, CPU seconds")
+    print(f"{n} meshes, {faces_total:,} faces, K = {args.points:,}, single thread, CPU seconds, best of {args.repeat}")
     print(f"sample stage (codec.sample_row):          {t_sample:8.2f} s  ({t_sample / n:.3f} s per asset)")
     print(f"fidelity figures (vertex map + figures):  {t_fid:8.2f} s  ({t_fid / n:.4f} s per asset)")
     print(f"fidelity / sample stage:                  {100 * t_fid / t_sample:8.2f} %  (target <= 10%)")

@@ -21,7 +21,7 @@ import numpy as np
 
 from pipeline.format import schema as fmt
 from pipeline.geometry.faces import DEFAULT_FACE_RULE, face_set
-from pipeline.geometry.labels import linear_keys, quantize, voxel_centers
+from pipeline.geometry.labels import linear_keys, voxel_centers
 
 __all__ = ["FIDELITY_KEYS", "FIDELITY_VERSION", "figures", "figures_from_row", "sample_row_and_figures", "vertex_map_of"]
 
@@ -89,11 +89,31 @@ def figures(faces: np.ndarray, vertex_map: np.ndarray, vertex_voxels: np.ndarray
             "max_faces_per_edge": fs.max_faces_per_edge}
 
 
+@numba.njit(cache=True)
+def _vertex_map(vertices, keys, res):
+    out = np.empty(vertices.shape[0], dtype=np.int64)
+    for i in range(vertices.shape[0]):
+        key = 0
+        for d in range(3):  # labels.quantize: clip(floor((x + 0.5) * res), 0, res - 1), in float64
+            q = np.floor((np.float64(vertices[i, d]) + 0.5) * res)
+            q = min(max(q, 0.0), res - 1.0)
+            key = key * res + np.int64(q)
+        lo, hi = 0, keys.shape[0]
+        while lo < hi:
+            mid = (lo + hi) // 2
+            if keys[mid] < key:
+                lo = mid + 1
+            else:
+                hi = mid
+        out[i] = lo
+    return out
+
+
 def vertex_map_of(vertices: np.ndarray, finest: np.ndarray, resolution: int) -> np.ndarray:
     """(N,) int64 row of each vertex (N, 3) among the sorted finest voxels (n_L, 3) of its labels: the
-    ``vertex_octree(...).vertex_map`` of the sample stage, found by binary search (no sort)."""
-    keys = linear_keys(finest, resolution)
-    return np.searchsorted(keys, linear_keys(quantize(vertices, resolution), resolution))
+    ``vertex_octree(...).vertex_map`` of the sample stage (``labels.quantize``, then a binary search
+    among the stored voxels' ``labels.linear_keys``; no sort)."""
+    return _vertex_map(np.ascontiguousarray(vertices), linear_keys(finest, resolution), int(resolution))
 
 
 def figures_from_row(row: dict, rule: str = DEFAULT_FACE_RULE) -> dict:

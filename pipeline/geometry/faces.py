@@ -50,17 +50,24 @@ def check_rule(rule: str) -> str:
 
 
 @numba.njit(cache=True)
-def _graph(u, v, n):
-    """Undirected edges (sorted unique u < v pairs) -> upper CSR (indptr, column = v) and symmetric
-    CSR (indptr, sorted neighbour lists)."""
+def _upper(u, n):
+    """indptr (n+1,) of the upper CSR of sorted unique u < v pairs (edge e = (u[e], v[e]))."""
     up = np.zeros(n + 1, dtype=np.int64)
-    deg = np.zeros(n + 1, dtype=np.int64)
     for e in range(u.shape[0]):
         up[u[e] + 1] += 1
+    for i in range(n):
+        up[i + 1] += up[i]
+    return up
+
+
+@numba.njit(cache=True)
+def _symmetric(u, v, n):
+    """Symmetric CSR (indptr (n+1,), sorted neighbour lists) of sorted unique u < v pairs."""
+    deg = np.zeros(n + 1, dtype=np.int64)
+    for e in range(u.shape[0]):
         deg[u[e] + 1] += 1
         deg[v[e] + 1] += 1
     for i in range(n):
-        up[i + 1] += up[i]
         deg[i + 1] += deg[i]
     fill = deg[:-1].copy()
     nbr = np.empty(2 * u.shape[0], dtype=np.int64)
@@ -70,7 +77,16 @@ def _graph(u, v, n):
     for e in range(u.shape[0]):
         nbr[fill[u[e]]] = v[e]
         fill[u[e]] += 1
-    return up, deg, nbr
+    return deg, nbr
+
+
+@numba.njit(cache=True)
+def _any_crowded(slots, counts):
+    """Some triangle has three or more triangles on each of its edges (a cap is possible)."""
+    for t in range(slots.shape[0]):
+        if min(counts[slots[t, 0]], counts[slots[t, 1]], counts[slots[t, 2]]) >= 3:
+            return True
+    return False
 
 
 @numba.njit(cache=True)
@@ -254,13 +270,14 @@ def face_set(edges: np.ndarray, vertices: np.ndarray, rule: str = DEFAULT_FACE_R
         u, v = keys // max(n, 1), keys % max(n, 1)
     if len(u) and (u.min() < 0 or v.max() >= n):
         raise ValueError(f"edge indices must lie in [0, {n})")
-    up, sym, nbr = _graph(u, v, n)
-    t64, slots, counts = _three_cycles(up, np.ascontiguousarray(v))
+    u, v = np.ascontiguousarray(u), np.ascontiguousarray(v)
+    t64, slots, counts = _three_cycles(_upper(u, n), v)
     tri = t64.astype(np.int32)
     if len(tri) == 0:
         return FaceSet(tri, tri, np.zeros(0, dtype=bool), 0)
-    if rule == "cycles":
+    if rule == "cycles" or not _any_crowded(slots, counts):
         return FaceSet(tri, tri, np.ones(len(tri), dtype=bool), int(counts.max()))
+    sym, nbr = _symmetric(u, v, n)
     kind = _cap_kind(t64, slots, counts, sym, nbr, np.asarray(vertices, dtype=np.float64), float(flatness))
     order = np.concatenate([np.flatnonzero(kind == 1), np.flatnonzero(kind == 2)])
     kept = _peel(order, slots, counts)  # counts now count kept faces only
