@@ -46,12 +46,48 @@ def runs(workers: int, config: RunConfig, repeats: int) -> list[dict]:
     return out
 
 
+def breakdown(config: RunConfig) -> None:
+    """Where one in-process run's time goes, in CPU seconds (independent of a shared machine's load):
+    the driver/worker process (orchestration: piece and shard I/O, forks, hashing, bookkeeping)
+    against the guarded children (the per-asset compute), and the top orchestration costs."""
+    import cProfile
+    import pstats
+    import resource
+
+    preload()
+    warm = tempfile.mkdtemp(prefix="lato-bench-warm-")
+    run([MANIFEST], warm, config, progress=False)
+    shutil.rmtree(warm)
+    folder = tempfile.mkdtemp(prefix="lato-bench-")
+    before = [resource.getrusage(w) for w in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)]
+    profile = cProfile.Profile()
+    profile.enable()
+    summary = run([MANIFEST], folder, config, progress=False)
+    profile.disable()
+    after = [resource.getrusage(w) for w in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)]
+    shutil.rmtree(folder)
+    own, children = ((a.ru_utime + a.ru_stime) - (b.ru_utime + b.ru_stime) for a, b in zip(after, before))
+    n = sum(summary.counts.values())
+    print(f"in-process run of {n} assets: orchestration CPU {own:.2f} s ({own / n:.3f} s/asset), "
+          f"guarded compute CPU {children:.2f} s ({children / n:.3f} s/asset); load average {os.getloadavg()[0]:.2f}")
+    stats = pstats.Stats(profile)
+    rows = sorted(((v[2], f"{k[2]} ({os.path.basename(k[0])})", v[1]) for k, v in stats.stats.items()
+                   if "select" not in k[2]), reverse=True)[:8]  # select: the driver waiting on children
+    print("  top orchestration costs (profiled wall seconds in this process):")
+    for tottime, name, calls in rows:
+        print(f"  {tottime:6.2f} s  {calls:5d} calls  {name}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--points", type=int, default=819_200)
     parser.add_argument("--repeats", type=int, default=5, help="runs per worker count; the median is reported")
+    parser.add_argument("--breakdown", action="store_true", help="only: where an in-process run's CPU time goes")
     args = parser.parse_args()
     config = RunConfig(normalize=NormalizeConfig(), sample=SampleConfig(n_points=args.points))
+    if args.breakdown:
+        breakdown(config)
+        return
     load_before = os.getloadavg()
     median = {}
     for rnd in range(2):  # 1, 2, 1, 2 workers: drifts in the machine's load hit both alike
