@@ -125,8 +125,10 @@ def test_active_voxels_contain_vertices_and_points(mesh):
     assert np.all(np.isin(labels.linear_keys(labels.quantize(p, R), R), surf))
     # dilation: exactly the surface's voxels plus every voxel the cube of half-size d around a point meets
     some = p[::8]
-    act = as_set(labels.active_voxels(v, f, some, R))
-    assert act == as_set(labels.active_voxels(v, f, None, R)) | cube_voxels(some, 1 / (4 * R - 1), R)
+    act = labels.linear_keys(labels.active_voxels(v, f, some, R), R)
+    cubes = labels.linear_keys(np.array(sorted(cube_voxels(some, 1 / (4 * R - 1), R))), R)
+    surface = labels.linear_keys(labels.active_voxels(v, f, None, R), R)
+    assert np.array_equal(act, np.union1d(surface, cubes))
 
 
 def cube_voxels(points, d, res):
