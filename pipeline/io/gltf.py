@@ -355,7 +355,10 @@ def check_nodes(header: dict, n_meshes: int) -> None:
         if d > MAX_NODE_DEPTH:
             raise AssetError(f"glTF node hierarchy is {d} levels deep (limit {MAX_NODE_DEPTH})")
     for s, scene in enumerate(_list(header, "scenes")):
-        for n in _obj(scene, f"glTF scene {s}").get("nodes") or []:
+        roots = _obj(scene, f"glTF scene {s}").get("nodes") or []
+        if not isinstance(roots, list):
+            raise AssetError(f"glTF scene {s} nodes is not a list")
+        for n in roots:
             _index(n, len(nodes), f"glTF scene {s} node")
 
 
@@ -405,7 +408,8 @@ def gpu_instances(header: dict, buffers: list[bytes]) -> dict[int, np.ndarray]:
     out = {}
     n_acc = len(_list(header, "accessors"))
     for index, node in enumerate(_list(header, "nodes")):
-        ext = (node.get("extensions") or {}).get("EXT_mesh_gpu_instancing")
+        extensions = node.get("extensions") or {}
+        ext = extensions.get("EXT_mesh_gpu_instancing") if isinstance(extensions, dict) else None
         if not ext:
             continue
         attrs = _obj(_obj(ext, f"glTF node {index} EXT_mesh_gpu_instancing").get("attributes") or {},
@@ -500,7 +504,17 @@ class Prepared:
 
 
 def prepare(path: str, data: bytes, fmt: str, max_bytes: int) -> Prepared:
-    """Parse, resolve, load, validate and triangulate a GLB / glTF file (see the module doc)."""
+    """Parse, resolve, load, validate and triangulate a GLB / glTF file (see the module doc).
+
+    A JSON value of an unexpected type anywhere the checks do not name is still this file's
+    problem: it fails as ``malformed glTF`` with the exception, never as an internal error."""
+    try:
+        return _prepare(path, data, fmt, max_bytes)
+    except (TypeError, AttributeError, KeyError, IndexError, ValueError, OverflowError) as err:
+        raise AssetError(f"malformed glTF: {type(err).__name__}: {err}") from None
+
+
+def _prepare(path: str, data: bytes, fmt: str, max_bytes: int) -> Prepared:
     if fmt == "glb":
         header, binary = read_glb_container(data)
     else:
