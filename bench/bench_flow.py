@@ -140,7 +140,7 @@ def plot_losses(runs: dict[str, str], path: str) -> None:
         loss = np.array([float(r["loss"]) for r in rows])
         ax.plot(step, loss, lw=0.8, alpha=0.45, label="every 10th step")
         k = max(1, len(loss) // 20)
-        if len(loss) > k:
+        if k > 1 and len(loss) > k:
             smooth = np.convolve(loss, np.ones(k) / k, mode="valid")
             ax.plot(step[k - 1:], smooth, lw=2, label=f"running mean of {k}")
         ax.set_title(f"{name} flow ({os.path.basename(os.path.normpath(run))})")
@@ -166,6 +166,8 @@ def main() -> int:
     ap.add_argument("--shift", type=float, default=3.0)
     ap.add_argument("--guidance", type=float, default=3.0)
     ap.add_argument("--plot", default=None, help="write the loss curves of both runs to this PNG")
+    ap.add_argument("--sections", default="structure,generate,remesh",
+                    help="which tables to print (comma separated: structure, generate, remesh)")
     args = ap.parse_args()
     if args.plot:
         plot_losses({"structure": args.structure, "latent": args.latent}, args.plot)
@@ -174,16 +176,20 @@ def main() -> int:
     sampler = SamplerConfig(args.steps, args.shift, args.guidance)
     requested = [int(x) for x in args.requested.split(",")]
     print(f"torch threads {torch.get_num_threads()}; sampler {sampler}\n")
+    sections = set(args.sections.split(","))
+    if sections & {"structure", "remesh"} and not args.manifest:
+        ap.error("the structure and remesh tables need --manifest")
     t0 = time.perf_counter()
-    if args.manifest:
+    if "structure" in sections:
         structure_fidelity(models, args.manifest, list(range(args.seeds)), sampler)
         print()
-    rows = vertex_control(models, requested, list(range(args.seeds)), sampler)
-    print_vertex_table(rows, requested)
-    print()
-    print_time_table(rows)
-    print(f"\n({len(rows)} meshes in {time.perf_counter() - t0:.0f} s)\n")
-    if args.manifest:
+    if "generate" in sections:
+        rows = vertex_control(models, requested, list(range(args.seeds)), sampler)
+        print_vertex_table(rows, requested)
+        print()
+        print_time_table(rows)
+        print(f"\n({len(rows)} meshes in {time.perf_counter() - t0:.0f} s)\n")
+    if "remesh" in sections:
         remesh_vs_vae(models, args.manifest, sampler, seed=0)
     return 0
 
