@@ -17,5 +17,5 @@ def test_readme_commands_exist():
     text = (REPO / "README.md").read_text()
     assert text.index("make shards") < 400 and text.index("make test") < 400
     commands = set(build_parser()._subparsers._group_actions[0].choices)
-    for cmd in re.findall(r"`lato (\w+)", text):
+    for cmd in re.findall(r"`lato ([\w-]+)", text):
         assert cmd in commands, cmd
