@@ -17,7 +17,9 @@ import pyarrow.parquet as pq
 
 from pipeline.errors import AssetStatus
 
-SCHEMA_VERSION = 1
+# 2: assets.parquet gains name, similarity and the shard-time fidelity columns; decoded features use
+#    the lexicographic corner order (README, Conventions)
+SCHEMA_VERSION = 2
 COMPRESSION = "zstd"
 
 # ---------------------------------------------------------------------------------------------

@@ -6,6 +6,7 @@ import pytest
 
 from loader_fixtures import run_dir  # noqa: F401 (fixture)
 from pipeline.format.manifest import FileEntry, ManifestError, load_manifest, parse_manifest
+from pipeline.format.schema import SCHEMA_VERSION
 
 
 def test_load_from_folder_file_and_file_url(run_dir):
@@ -29,14 +30,14 @@ def test_bad_manifests_are_named(tmp_path):
         load_manifest(tmp_path)
     with pytest.raises(ManifestError, match="not a lato-dataset manifest"):
         parse_manifest({"format": "mds"}, "x.json")
-    with pytest.raises(ManifestError, match="schema_version 2 is not one this code reads"):
-        parse_manifest({"format": "lato-dataset", "schema_version": 2}, "x.json")
+    with pytest.raises(ManifestError, match="schema_version 99 is not one this code reads"):
+        parse_manifest({"format": "lato-dataset", "schema_version": 99}, "x.json")
     with pytest.raises(ManifestError, match="bad file entry"):
-        parse_manifest({"format": "lato-dataset", "schema_version": 1, "files": {"shards": [{"path": "a"}]}}, "x.json")
+        parse_manifest({"format": "lato-dataset", "schema_version": SCHEMA_VERSION, "files": {"shards": [{"path": "a"}]}}, "x.json")
 
 
 def test_remote_urls_join_posix_paths():
-    m = parse_manifest({"format": "lato-dataset", "schema_version": 1,
+    m = parse_manifest({"format": "lato-dataset", "schema_version": SCHEMA_VERSION,
                         "files": {"shards": [{"path": "shards/s.parquet", "rows": 1, "row_groups": 1, "bytes": 1,
                                               "sha256": "0" * 64}]}}, "s3://b/run/manifest.json")
     assert m.is_remote and m.url(m.shards[0]) == "s3://b/run/shards/s.parquet"

@@ -11,6 +11,7 @@ import pytest
 
 from conftest import SAMPLE_CORPUS, SAMPLE_MANIFEST
 from pipeline.cli import main
+from pipeline.format.schema import SCHEMA_VERSION
 from pipeline.format.codec import decode_row
 from pipeline.process import process_asset
 
@@ -105,7 +106,7 @@ def test_manifest_lists_every_file_with_checksums(built):
     for f in shard_files:
         meta = pq.ParquetFile(built / f["path"]).metadata
         assert meta.num_rows == f["rows"] and meta.num_row_groups == f["row_groups"]
-    assert manifest["totals"]["failed"] == 1 and manifest["schema_version"] == 1
+    assert manifest["totals"]["failed"] == 1 and manifest["schema_version"] == SCHEMA_VERSION
     assert manifest["config"]["sample"]["n_points"] == K and len(manifest["config_hash"]) == 16
     assert main(["verify", str(built)]) == 0
 
