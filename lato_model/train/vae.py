@@ -93,8 +93,11 @@ def train_vae(manifest: str, cfg: VAEConfig | str, out_dir: str, *, steps: int |
     end = total if stop_after is None else min(total, step + stop_after)
     model.train()
     t0 = time.perf_counter()
+    empty_passes = 0
     while step < end:
+        yielded = 0
         for batch in loader:
+            yielded += 1
             terms = net(to_device(batch, info.device), noise_seed=step)
             opt.zero_grad(set_to_none=True)
             terms["loss"].backward()
@@ -117,6 +120,12 @@ def train_vae(manifest: str, cfg: VAEConfig | str, out_dir: str, *, steps: int |
                 barrier()
             if step >= end:
                 break
+        if not yielded:  # the epoch's dropped tail left nothing for this rank: start the next epoch
+            if empty_passes:
+                raise ValueError(f"{manifest}: no batch for rank {info.rank} in two epochs (fewer assets than "
+                                 f"world size x batch size = {info.world_size} x {cfg.batch_size}?)")
+            loader.dataset.set_epoch(loader.dataset.epoch + 1)
+        empty_passes = 0 if yielded else empty_passes + 1
     bar.close()
     logger.close()
     return model

@@ -55,7 +55,7 @@ def _ddp_worker(rank, world, port, run, out):
     dist.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank, world_size=world)
     try:
         torch.set_num_threads(1)
-        model = train_vae(run, _cfg(batch_size=1), out, steps=2, show_progress=False,
+        model = train_vae(run, _cfg(batch_size=1), out, steps=1, show_progress=False,
                           dist_info=DistInfo(rank, world, 0, "cpu"))
         gathered = [None] * world
         dist.all_gather_object(gathered, {k: v.tolist() for k, v in model.state_dict().items()})
@@ -75,8 +75,9 @@ def test_ddp_two_processes_match_one(vae_run, tmp_path):
     mp.spawn(_ddp_worker, args=(2, port, str(vae_run), str(out)), nprocs=2, join=True)
     w0, w1 = json.loads((out / "weights.json").read_text())
     assert w0 == w1  # replicas in step
-    single = train_vae(str(vae_run), _cfg(batch_size=2), str(tmp_path / "one"), steps=2, show_progress=False)
-    assert _losses(out) == pytest.approx(_losses(tmp_path / "one"), rel=1e-4)  # same global batches
+    # one step: with 3 assets the next global batch differs (2 ranks drop the epoch's tail, 1 does not)
+    single = train_vae(str(vae_run), _cfg(batch_size=2), str(tmp_path / "one"), steps=1, show_progress=False)
+    assert _losses(out) == pytest.approx(_losses(tmp_path / "one"), rel=1e-4)  # same global batch
     _close({k: torch.tensor(v) for k, v in w0.items()}, _state(single), tol=1e-4)
 
 
@@ -86,7 +87,10 @@ def test_reconstruct_writes_meshes_and_metrics(vae_run, tmp_path):
     from pipeline.cli import main
 
     run = tmp_path / "run"
-    train_vae(str(vae_run), _cfg(), str(run), steps=2, show_progress=False)
+    # an untrained model: keep every voxel and every candidate pair (bounded to 4 nearest), so the
+    # files have faces; this checks the plumbing, the trained figures are in the README
+    train_vae(str(vae_run), _cfg(all_pairs_max_vertices=64, knn_candidates=4, prune_threshold=0.0, edge_threshold=0.0),
+              str(run), steps=2, show_progress=False)
     out = tmp_path / "rec"
     assert main(["reconstruct", str(run), "--manifest", str(vae_run), "--out", str(out), "--limit", "2",
                  "--metric-points", "2000", "--quiet"]) == 0
@@ -99,9 +103,8 @@ def test_reconstruct_writes_meshes_and_metrics(vae_run, tmp_path):
         assert keys <= set(r)
         assert r["oracle_face_recall"] > 0.5  # the labels' own rebuild is good on plates
         mesh = trimesh.load(out / r["mesh"], force="mesh", process=False)
-        assert len(mesh.vertices) == r["n_vertices"]
-        if len(mesh.faces):
-            assert mesh.faces.max() < len(mesh.vertices)
+        assert len(mesh.faces) == r["n_faces"] - r["n_degenerate_faces_dropped"] > 0
+        assert mesh.faces.min() >= 0 and mesh.faces.max() < len(mesh.vertices)
 
 
 def test_corrupt_run_checkpoint_is_refused(vae_run, tmp_path):
