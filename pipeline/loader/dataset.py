@@ -102,10 +102,15 @@ class StreamingMeshDataset(IterableDataset):
     def _position(self) -> int:
         return min(self._start + self._consumed * self.world_size, self.num_samples)
 
+    def _epoch_done(self, pos: int) -> bool:
+        """Nothing of the epoch is left from ``pos`` on: all consumed, or (drop_last) only a tail
+        shorter than the world size, which no rank takes."""
+        return pos >= self.num_samples or (self.drop_last and self.num_samples - pos < self.world_size)
+
     def _normalize(self) -> None:
         """Fold consumed items into the start; a finished epoch becomes the next epoch's start."""
         pos = self._position()
-        if pos >= self.num_samples:
+        if self._epoch_done(pos):
             self.epoch, pos = self.epoch + 1, 0
         self._start, self._consumed = pos, 0
 
@@ -120,7 +125,7 @@ class StreamingMeshDataset(IterableDataset):
         consumed (this rank's count times the world size). Resumes at any world size."""
         pos = self._position()
         epoch = self.epoch
-        if pos >= self.num_samples:
+        if self._epoch_done(pos):
             epoch, pos = epoch + 1, 0
         return {"epoch": epoch, "sample_in_epoch": pos, "seed": self.seed, "shuffle": self.shuffle,
                 "block_row_groups": self.block_row_groups, "shuffle_window": self.shuffle_window,

@@ -75,6 +75,19 @@ def test_two_ranks_split_the_epoch(run_dir):
     assert len(d0) == len(full) // 3
 
 
+def test_dropped_tail_ends_the_epoch(run_dir):
+    """With drop_last, a tail shorter than the world size is nobody's: the next iteration is the
+    next epoch (it used to yield nothing, forever), and the state says so."""
+    n = len(_ids(run_dir, seed=2))
+    world = n - 1 if n > 2 else 2
+    ds = StreamingMeshDataset(run_dir, seed=2, rank=0, world_size=world, drop_last=True, **FAST)
+    first = [it["asset_id"] for it in ds]
+    assert len(first) == n // world
+    assert ds.state_dict()["epoch"] == 1 and ds.state_dict()["sample_in_epoch"] == 0
+    second = [it["asset_id"] for it in ds]
+    assert len(second) == n // world and ds.epoch == 1
+
+
 def test_resume_after_k_items_gives_the_rest(run_dir):
     ds = StreamingMeshDataset(run_dir, seed=4, **FAST)
     full = [it["asset_id"] for it in StreamingMeshDataset(run_dir, seed=4, **FAST)]
