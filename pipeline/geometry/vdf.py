@@ -260,28 +260,29 @@ def sample_surface(vertices: np.ndarray, faces: np.ndarray, n_points: int = DEFA
 # ----------------------------------------------------------------------------- decoding
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _decode_one(vertices, faces, f, blob, p, out_points, row):
+    """Point ``p`` of the blob (its 40-bit word) on face ``f``, into ``out_points[row]``."""
+    o = 5 * p
+    word = np.uint64(0)
+    for b in range(5):
+        word |= np.uint64(blob[o + b]) << np.uint64(8 * b)
+    u = (np.float64(word & np.uint64(_BARY_MAX)) + 0.5) * (1.0 / _BARY_SCALE)
+    v = (np.float64(word >> np.uint64(20)) + 0.5) * (1.0 / _BARY_SCALE)
+    w = 1.0 - u - v
+    i, j, k = faces[f, 0], faces[f, 1], faces[f, 2]
+    for d in range(3):
+        out_points[row, d] = np.float32(
+            w * np.float64(vertices[i, d]) + u * np.float64(vertices[j, d]) + v * np.float64(vertices[k, d])
+        )
+
+
 @numba.njit(cache=True, nogil=True)
 def _decode_surface(vertices, faces, counts, blob, out_points, out_face):
-    inv = 1.0 / _BARY_SCALE
-    mask = np.uint64(_BARY_MAX)
     p = 0
     for f in range(faces.shape[0]):
-        c = counts[f]
-        if c == 0:
-            continue
-        i, j, k = faces[f, 0], faces[f, 1], faces[f, 2]
-        for _ in range(c):
-            o = 5 * p
-            word = np.uint64(0)
-            for b in range(5):
-                word |= np.uint64(blob[o + b]) << np.uint64(8 * b)
-            u = (np.float64(word & mask) + 0.5) * inv
-            v = (np.float64(word >> np.uint64(20)) + 0.5) * inv
-            w = 1.0 - u - v
-            for d in range(3):
-                out_points[p, d] = np.float32(
-                    w * np.float64(vertices[i, d]) + u * np.float64(vertices[j, d]) + v * np.float64(vertices[k, d])
-                )
+        for _ in range(counts[f]):
+            _decode_one(vertices, faces, f, blob, p, out_points, p)
             out_face[p] = f
             p += 1
 
@@ -531,8 +532,6 @@ def sample_features(vertices: np.ndarray, faces: np.ndarray, samples: SurfaceSam
 @numba.njit(cache=True, nogil=True)
 def _decode_surface_at(vertices, faces, counts, blob, index, out_points, out_face):
     """``_decode_surface`` for the points ``index`` (sorted ascending) only: same arithmetic."""
-    inv = 1.0 / _BARY_SCALE
-    mask = np.uint64(_BARY_MAX)
     f = -1
     end = np.int64(0)
     for t in range(index.shape[0]):
@@ -540,18 +539,7 @@ def _decode_surface_at(vertices, faces, counts, blob, index, out_points, out_fac
         while p >= end:
             f += 1
             end += np.int64(counts[f])
-        i, j, k = faces[f, 0], faces[f, 1], faces[f, 2]
-        o = 5 * p
-        word = np.uint64(0)
-        for b in range(5):
-            word |= np.uint64(blob[o + b]) << np.uint64(8 * b)
-        u = (np.float64(word & mask) + 0.5) * inv
-        v = (np.float64(word >> np.uint64(20)) + 0.5) * inv
-        w = 1.0 - u - v
-        for d in range(3):
-            out_points[t, d] = np.float32(
-                w * np.float64(vertices[i, d]) + u * np.float64(vertices[j, d]) + v * np.float64(vertices[k, d])
-            )
+        _decode_one(vertices, faces, f, blob, p, out_points, t)
         out_face[t] = f
 
 
