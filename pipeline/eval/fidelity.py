@@ -21,7 +21,7 @@ import numpy as np
 
 from pipeline.format import schema as fmt
 from pipeline.geometry.faces import DEFAULT_FACE_RULE, face_set
-from pipeline.geometry.labels import linear_keys, voxel_centers
+from pipeline.geometry.labels import ascending3, linear_keys, voxel_centers
 
 __all__ = ["FIDELITY_KEYS", "FIDELITY_VERSION", "figures", "figures_from_row", "sample_row_and_figures", "vertex_map_of"]
 
@@ -35,13 +35,7 @@ def _match(faces, vertex_map, cand, start, kept, is_face):
     how many clean faces are kept candidates (-1 if a non-collapsed mapped face is no candidate)."""
     found = 0
     for f in range(faces.shape[0]):
-        a, b, c = vertex_map[faces[f, 0]], vertex_map[faces[f, 1]], vertex_map[faces[f, 2]]
-        if a > b:
-            a, b = b, a
-        if b > c:
-            b, c = c, b
-        if a > b:
-            a, b = b, a
+        a, b, c = ascending3(vertex_map[faces[f, 0]], vertex_map[faces[f, 1]], vertex_map[faces[f, 2]])
         if a == b or b == c:
             continue  # collapsed by a vertex collision: lost
         lo, hi = start[a], start[a + 1]  # rows whose first vertex is a

@@ -29,7 +29,7 @@ from pipeline.geometry.mesh import csr_edges_unique
 __all__ = [
     "DEFAULT_BASE_RESOLUTION", "DEFAULT_LEVELS", "quantize", "voxel_centers", "linear_keys", "keys_to_coords", "VertexOctree",
     "vertex_octree", "octree_parents", "octree_child_masks", "MergedTopology", "merged_topology", "tri_box_overlap",
-    "default_point_dilation", "active_voxels", "segment_voxels", "edge_voxels",
+    "default_point_dilation", "active_voxels", "segment_voxels", "edge_voxels", "ascending3",
 ]
 
 DEFAULT_BASE_RESOLUTION = 128
@@ -263,7 +263,7 @@ class MergedTopology(NamedTuple):
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
-def _ascending3(a, b, c):
+def ascending3(a, b, c):
     """Three integers in ascending order."""
     if a > b:
         a, b = b, a
@@ -310,7 +310,7 @@ def _dedupe_faces(rem, n):
     hig = np.empty(start[n], np.int64)
     for f in range(m):
         if ok[f]:
-            lo, md, hi = _ascending3(rem[f, 0], rem[f, 1], rem[f, 2])
+            lo, md, hi = ascending3(rem[f, 0], rem[f, 1], rem[f, 2])
             t = fill[lo]
             bucket[t], mid[t], hig[t] = f, md, hi
             fill[lo] += 1
