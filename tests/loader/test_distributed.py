@@ -36,6 +36,7 @@ def _worker(rank, world, port, run, out):
         if rank == 0:
             with open(out, "w") as fh:
                 json.dump(gathered, fh)
+        dist.barrier()  # neither rank tears gloo down while the other still talks (gloo aborts then)
     finally:
         dist.destroy_process_group()
 
