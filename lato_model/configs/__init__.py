@@ -22,6 +22,9 @@ class VAEConfig:
     points_per_asset: int = 8192       # K points per asset (random subset of the stored samples)
     n_knn: int = 8                     # negative pairs per vertex among its nearest vertices
     n_random: int = 8                  # random negative pairs per vertex
+    hard_negatives: int = 0            # per vertex, the top-scoring non-edges of a random pool of inference
+                                       # candidates, mined each step with the current head (ours, not the paper's)
+    hard_pool: int = 64                # pool size per vertex for hard_negatives
     # encoder
     in_channels: int = 15              # [xyz voxel-local, normal, d0, d1, d2]
     pointnet_hidden: int = 64

@@ -128,14 +128,59 @@ class TVoxelVAE(nn.Module):
                 raise ValueError(f"child_masks_{lvl - 1} disagree with vertex_voxels_{lvl} (batch contract broken)")
             parents = stage.refine(kept, ctx)
         conn = self.connection.features(parents, ctx)
-        pairs = batch["pairs"]
-        conn_loss = bce(self.connection.score(conn, pairs), batch["pair_labels"])
+        pairs, labels = batch["pairs"], batch["pair_labels"]
+        if cfg.hard_negatives > 0:
+            pairs, labels = self._with_hard_negatives(conn, parents, pairs, labels, batch["edges"],
+                                                      0 if noise_seed is None else noise_seed, batch["asset_id"])
+        conn_loss = bce(self.connection.score(conn, pairs), labels)
         terms["connection"] = item_mean(conn_loss, parents.batch[pairs[:, 0]], nb)
         terms["kl"] = item_mean(kl_divergence(mean, logvar), z.batch, nb)
         terms["prune"] = sum(terms[f"prune_{lvl}"] for lvl in range(cfg.levels))
         terms["loss"] = (cfg.prune_weight * terms["prune"] + cfg.vertex_weight * terms["vertex"]
                          + cfg.connection_weight * terms["connection"] + cfg.kl_weight * terms["kl"])
         return terms
+
+    @torch.no_grad()
+    def _with_hard_negatives(self, conn, vertices: SparseTensor, pairs: torch.Tensor, labels: torch.Tensor,
+                             edges: torch.Tensor, seed: int, asset_ids: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
+        """The loader's pairs united with each item's ``hard_negatives`` x n highest-scoring non-edges,
+        scored by the current head, among a pool of ``hard_pool`` x n candidates drawn at random from
+        those :meth:`decode` scores (all pairs up to ``all_pairs_max_vertices`` vertices, else kNN).
+        The loader's kNN and random negatives cover the nearest and the far pairs, but at inference
+        every pair is scored, and the false edges were mostly the mid-range ones. Each item's pool is
+        drawn from a generator seeded by (``seed``, its asset id), as the reparameterisation noise, so
+        it does not depend on batching or on the data-parallel split.
+        Returns (pairs (P', 2) sorted by key, unique; labels (P',), 1 exactly for ``edges``)."""
+        cfg = self.cfg
+        n_all = len(vertices)
+        ekeys = torch.sort(edges[:, 0] * n_all + edges[:, 1]).values
+        mined = [pairs[:, 0] * n_all + pairs[:, 1]]
+        offsets = vertices.offsets.tolist()
+        for b in range(vertices.batch_size):
+            gen = _item_generator(seed, "pairs:" + asset_ids[b])
+            lo, hi = offsets[b], offsets[b + 1]
+            n = hi - lo
+            if n < 2:
+                continue
+            pool = cfg.hard_pool * n
+            if n <= cfg.all_pairs_max_vertices and pool < n * (n - 1) // 2:
+                i = torch.randint(0, n, (pool,), generator=gen)
+                j = torch.randint(0, n - 1, (pool,), generator=gen)
+                j = j + (j >= i).long()
+                cand = torch.stack([torch.minimum(i, j), torch.maximum(i, j)], 1)
+            else:
+                cand = candidate_pairs(vertices.coords[lo:hi, 1:].cpu(), cfg.all_pairs_max_vertices,
+                                       cfg.knn_candidates)
+                if len(cand) > pool:
+                    cand = cand[torch.randperm(len(cand), generator=gen)[:pool]]
+            cand = cand.to(pairs.device) + lo
+            keys = cand[:, 0] * n_all + cand[:, 1]
+            scores = torch.cat([self.connection.score(conn, chunk) for chunk in cand.split(cfg.pair_chunk)])
+            scores[_isin_sorted(keys, ekeys)] = -torch.inf
+            top = scores.topk(min(cfg.hard_negatives * n, len(keys))).indices
+            mined.append(keys[top[torch.isfinite(scores[top])]])
+        keys = torch.unique(torch.cat(mined))  # sorted
+        return torch.stack([keys // n_all, keys % n_all], 1), _isin_sorted(keys, ekeys).to(labels.dtype)
 
     def _prune_loss(self, logits, target, item, nb):
         loss = bce(logits, target)
@@ -184,10 +229,22 @@ class TVoxelVAE(nn.Module):
         return self.decode(self.encode_latents(batch), **kw)
 
 
+def _item_generator(seed: int, asset_id: str) -> torch.Generator:
+    """A CPU generator seeded by (seed, crc32(asset_id))."""
+    return torch.Generator().manual_seed((int(seed) * 1_000_003 + zlib.crc32(asset_id.encode())) % (1 << 63))
+
+
 def _item_noise(seed: int, asset_id: str, shape: tuple[int, int]) -> torch.Tensor:
-    """Standard normal noise from a generator seeded by (seed, crc32(asset_id))."""
-    g = torch.Generator().manual_seed((int(seed) * 1_000_003 + zlib.crc32(asset_id.encode())) % (1 << 63))
-    return torch.randn(shape, generator=g)
+    """Standard normal noise from :func:`_item_generator`."""
+    return torch.randn(shape, generator=_item_generator(seed, asset_id))
+
+
+def _isin_sorted(keys: torch.Tensor, sorted_ref: torch.Tensor) -> torch.Tensor:
+    """(N,) bool: which ``keys`` occur in the sorted 1-D ``sorted_ref``."""
+    if len(sorted_ref) == 0:
+        return torch.zeros(len(keys), dtype=torch.bool, device=keys.device)
+    pos = torch.searchsorted(sorted_ref, keys).clamp(max=len(sorted_ref) - 1)
+    return sorted_ref[pos] == keys
 
 
 def _top1_per_group(logits: torch.Tensor, group: torch.Tensor, n_groups: int) -> torch.Tensor:

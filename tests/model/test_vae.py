@@ -90,6 +90,45 @@ def test_connection_head_is_order_invariant(model, batch):
                                rtol=0, atol=0)
 
 
+def test_hard_negatives_are_top_scoring_non_edges(batch):
+    """Mined pairs: the loader's pairs plus, per item, the highest-scoring non-edges of its pool;
+    labels are 1 exactly on the edges; the pool is drawn from a generator seeded by the step."""
+    import dataclasses
+
+    torch.manual_seed(0)
+    cfg = dataclasses.replace(load_config("tiny"), hard_negatives=3, hard_pool=10_000)  # pool covers all pairs
+    model = TVoxelVAE(cfg)
+    verts = SparseTensor(batch["vertex_voxels_1"], torch.randn(len(batch["vertex_voxels_1"]), 32), 32, 2)
+    feats = model.connection.features(verts, model.context(model.encode_latents(batch)))
+    pairs, labels = model._with_hard_negatives(feats, verts, batch["pairs"], batch["pair_labels"], batch["edges"], 7,
+                                               batch["asset_id"])
+    n = len(verts)
+    keys = pairs[:, 0] * n + pairs[:, 1]
+    assert torch.equal(keys, torch.unique(keys)) and (pairs[:, 0] < pairs[:, 1]).all()
+    ekeys = set((batch["edges"][:, 0] * n + batch["edges"][:, 1]).tolist())
+    assert labels.tolist() == [float(k in ekeys) for k in keys.tolist()]
+    assert set((batch["pairs"][:, 0] * n + batch["pairs"][:, 1]).tolist()) <= set(keys.tolist())
+    off = verts.offsets.tolist()
+    for b in range(2):  # the 3 x n best-scoring non-edges of each item, among all its pairs, are in
+        lo, hi = off[b], off[b + 1]
+        cand = candidate_pairs(verts.coords[lo:hi, 1:], 10_000, 8) + lo
+        ck = cand[:, 0] * n + cand[:, 1]
+        neg = torch.tensor([k not in ekeys for k in ck.tolist()])
+        s = model.connection.score(feats, cand)[neg]
+        best = set(ck[neg][s.topk(3 * (hi - lo)).indices].tolist())
+        assert best <= set(keys.tolist())
+    small = dataclasses.replace(cfg, hard_pool=2)  # a random pool, seeded by (step, asset)
+    model.cfg = small
+    a = model._with_hard_negatives(feats, verts, batch["pairs"], batch["pair_labels"], batch["edges"], 7,
+                                   batch["asset_id"])
+    b = model._with_hard_negatives(feats, verts, batch["pairs"], batch["pair_labels"], batch["edges"], 7,
+                                   batch["asset_id"])
+    c = model._with_hard_negatives(feats, verts, batch["pairs"], batch["pair_labels"], batch["edges"], 8,
+                                   batch["asset_id"])
+    assert torch.equal(a[0], b[0]) and not torch.equal(a[0], c[0])
+    assert len(a[0]) < len(pairs)
+
+
 def test_loss_falls_on_one_asset():
     torch.manual_seed(0)
     cfg = load_config("tiny", lr=3e-3)
