@@ -1,6 +1,6 @@
 """Throughput of `lato shards` on the bundled corpus with 1 and 2 Dask workers (LocalCluster).
 
-    .venv/bin/python bench/bench_shards.py [--points K] [--repeats N]
+    .venv/bin/python bench/bench_shards.py [--points K] [--repeats N] [--breakdown | --timeline WORKERS]
 
 Each run starts from an empty output folder; cluster start-up is excluded (the executor exists
 before the run starts), everything else is in: normalize, sample + labels, packing, manifests.
@@ -78,15 +78,65 @@ def breakdown(config: RunConfig) -> None:
         print(f"  {tottime:6.2f} s  {calls:5d} calls  {name}")
 
 
+def timeline(config: RunConfig, workers: int = 2) -> None:
+    """One warmed run on ``workers`` workers with Dask's task stream recorded: per worker, busy
+    seconds by task kind and idle seconds, and the run's wall time split into the span where tasks
+    ran and the driver-only time before and after (where the scaling is lost)."""
+    import time
+    from collections import defaultdict
+
+    from distributed import get_task_stream
+
+    executor = DaskExecutor(n_workers=workers, worker_setup=preload)
+    try:
+        warm = tempfile.mkdtemp(prefix="lato-bench-warm-")
+        run([MANIFEST], warm, config, executor, progress=False)
+        shutil.rmtree(warm)
+        folder = tempfile.mkdtemp(prefix="lato-bench-")
+        with get_task_stream(executor.client) as stream:
+            t0 = time.time()
+            summary = run([MANIFEST], folder, config, executor, progress=False)
+            t1 = time.time()
+        shutil.rmtree(folder)
+    finally:
+        executor.close()
+    busy = defaultdict(lambda: defaultdict(float))
+    spans = []
+    for task in stream.data:
+        kind = task["key"].split("-", 1)[0]
+        for ss in task["startstops"]:
+            if ss["action"] == "compute":
+                busy[task["worker"]][kind] += ss["stop"] - ss["start"]
+                spans.append((ss["start"], ss["stop"], task["worker"], kind, task["key"]))
+    spans.sort()
+    wall = t1 - t0
+    first, last = spans[0][0] - t0, spans[-1][1] - t0
+    print(f"{workers} workers, {sum(summary.counts.values())} assets: wall {wall:.2f} s; tasks ran from "
+          f"{first:.2f} s to {last:.2f} s; driver alone before {first:.2f} s, after {wall - last:.2f} s")
+    for w, kinds in sorted(busy.items()):
+        total = sum(kinds.values())
+        print(f"  worker {w}: busy {total:.2f} s ({', '.join(f'{k} {v:.2f}' for k, v in sorted(kinds.items()))}), "
+              f"idle {wall - total:.2f} s of the wall time")
+    print("  tasks (start-stop s from the run's start, worker, key):")
+    names = {w: i for i, w in enumerate(sorted(busy))}
+    for a, b, w, kind, key in spans:
+        print(f"    {a - t0:6.2f}-{b - t0:6.2f}  w{names[w]}  {key[:60]}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--points", type=int, default=819_200)
     parser.add_argument("--repeats", type=int, default=5, help="runs per worker count; the median is reported")
     parser.add_argument("--breakdown", action="store_true", help="only: where an in-process run's CPU time goes")
+    parser.add_argument("--timeline", type=int, metavar="WORKERS", default=None,
+                        help="only: one run on WORKERS workers with each worker's busy and idle time and every task")
     args = parser.parse_args()
     config = RunConfig(normalize=NormalizeConfig(), sample=SampleConfig(n_points=args.points))
     if args.breakdown:
         breakdown(config)
+        return
+    if args.timeline:
+        timeline(config, args.timeline)
         return
     load_before = os.getloadavg()
     median = {}

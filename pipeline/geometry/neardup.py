@@ -7,8 +7,9 @@ noise added to the copies of a seam vertex stops them being welded). Hence:
 
 * ``group_key(n_faces)``: the key a run groups on (a Dask ``groupby`` on one column of
   ``assets.parquet``; no all-pairs comparison across the corpus);
-* within a group, assets are sorted by ``descriptor`` (the three sorted bounding-box extents of the
-  normalized mesh) and only neighbours whose descriptors differ by at most ``tolerance`` are compared;
+* within a group, an asset is compared only with the earlier ones whose ``descriptor`` (the three
+  sorted bounding-box extents of the normalized mesh) differs by at most ``tolerance``, in input
+  order (``NearDuplicateIndex``, incremental, so a run decides an asset once every earlier one is in);
 * ``similarity``: the share of points — vertices and face centroids, so connectivity counts — that
   have a point of the other mesh within ``tolerance`` (1.0 for an exact re-export), the smaller of the
   two directions; ``is_near_duplicate`` when at least ``MIN_SIMILARITY``.
@@ -23,7 +24,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-__all__ = ["DEFAULT_TOLERANCE", "MIN_SIMILARITY", "group_key", "descriptor", "similarity", "find_near_duplicates"]
+__all__ = ["DEFAULT_TOLERANCE", "MIN_SIMILARITY", "group_key", "descriptor", "similarity", "NearDuplicateIndex",
+           "find_near_duplicates"]
 
 DEFAULT_TOLERANCE = 4.0 / 1024  # 4 finest voxels at the default 1024^3 (normalized units)
 MIN_SIMILARITY = 0.99
@@ -60,29 +62,86 @@ def similarity(a: tuple[np.ndarray, np.ndarray], b: tuple[np.ndarray, np.ndarray
     return float(min(np.isfinite(da).mean(), np.isfinite(db).mean()))
 
 
+class NearDuplicateIndex:
+    """Near-duplicates found incrementally, in input order: :meth:`add` each mesh once, earliest
+    first, with its group key; it is compared with the earlier meshes of its group whose descriptors
+    are within ``tolerance``, in input order, and is a near-duplicate of the first one at least
+    ``min_similarity`` similar (reported as that one's own first when it is a copy itself).
+
+    Whether a mesh is a copy depends only on the meshes before it, so a run can decide it as soon
+    as every earlier input is normalized (and sample it then, while later inputs still normalize).
+    Meshes are given as loaders and loaded only when their group has a second member; the last
+    ``cache`` loaded meshes are kept."""
+
+    def __init__(self, tolerance: float = DEFAULT_TOLERANCE, min_similarity: float = MIN_SIMILARITY,
+                 cache: int = 64):
+        self.tolerance, self.min_similarity, self.cache = tolerance, min_similarity, cache
+        self._groups: dict[str, _Group] = {}
+        self._loaders: dict = {}
+        self._first: dict = {}                  # copy -> its first (not a copy)
+        self._result: dict = {}                 # item -> (first, similarity) or None
+        self._meshes: dict = {}                 # loaded meshes, insertion-ordered (LRU)
+
+    def add(self, item, group: str, load) -> tuple | None:
+        """(first, similarity) when ``item`` (``load() -> (vertices, faces)``) is a near-duplicate of
+        an earlier item, else None. Adding an item again returns its first answer."""
+        if item in self._result:
+            return self._result[item]
+        g = self._groups.setdefault(group, _Group())
+        self._loaders[item] = load
+        result = None
+        if g.ids:
+            if len(g.ids) == 1:  # the group's first member waited for a second one to be looked at
+                g.desc[0] = descriptor(self._mesh(g.ids[0])[0])
+            d = descriptor(self._mesh(item)[0])
+            close = np.flatnonzero(np.abs(g.desc[:len(g.ids)] - d).max(1) <= self.tolerance)
+            for pos in close:  # input order
+                other = g.ids[pos]
+                s = similarity(self._mesh(item), self._mesh(other), self.tolerance)
+                if s >= self.min_similarity:
+                    result = (self._first.get(other, other), s)
+                    self._first[item] = result[0]
+                    break
+            g.append(item, d)
+        else:
+            g.append(item, None)
+        self._result[item] = result
+        return result
+
+    def _mesh(self, item):
+        mesh = self._meshes.pop(item, None)
+        if mesh is None:
+            mesh = self._loaders[item]()
+        self._meshes[item] = mesh
+        while len(self._meshes) > self.cache:
+            self._meshes.pop(next(iter(self._meshes)))
+        return mesh
+
+
+class _Group:
+    """One group's items in input order and their descriptors (a growing (capacity, 3) array)."""
+
+    def __init__(self):
+        self.ids: list = []
+        self.desc = np.zeros((4, 3))
+
+    def append(self, item, d) -> None:
+        if len(self.ids) == len(self.desc):
+            self.desc = np.concatenate([self.desc, np.zeros_like(self.desc)])
+        if d is not None:
+            self.desc[len(self.ids)] = d
+        self.ids.append(item)
+
+
 def find_near_duplicates(meshes: list[tuple[np.ndarray, np.ndarray]], tolerance: float = DEFAULT_TOLERANCE,
                          min_similarity: float = MIN_SIMILARITY) -> list[tuple[int, int, float]]:
     """Within one group (meshes of equal counts, in input order): (later, first, similarity) for
-    every mesh that is a near-duplicate of an earlier one that is itself not a duplicate."""
-    desc = [descriptor(v) for v, _ in meshes]
-    order = sorted(range(len(meshes)), key=lambda i: (desc[i][0], i))
-    first_of: dict[int, tuple[int, float]] = {}
-    for pos, i in enumerate(order):
-        for j in order[pos + 1:]:
-            if desc[j][0] - desc[i][0] > tolerance:
-                break
-            if np.abs(desc[i] - desc[j]).max() > tolerance:
-                continue
-            later, first = max(i, j), min(i, j)
-            if later in first_of and first_of[later][0] < first:
-                continue
-            s = similarity(meshes[i], meshes[j], tolerance)
-            if s >= min_similarity:
-                first_of[later] = (first, s)
+    every mesh that is a near-duplicate of an earlier one (``first``: the earliest that is not a copy
+    itself; ``similarity``: to the earliest similar one)."""
+    index = NearDuplicateIndex(tolerance, min_similarity, cache=len(meshes))
     out = []
-    for later in sorted(first_of):  # point every copy at a first that is not a copy itself
-        first, s = first_of[later]
-        while first in first_of:
-            first = first_of[first][0]
-        out.append((later, first, s))
+    for i, mesh in enumerate(meshes):
+        found = index.add(i, "", lambda mesh=mesh: mesh)
+        if found is not None:
+            out.append((i, found[0], found[1]))
     return out

@@ -10,8 +10,9 @@
 * ``filter_report``: for a run already done, what each threshold would remove (assets and faces)
   and the worst decile of face recall and precision in what remains (``lato curate DIR``).
 * near-duplicates: ``pipeline.geometry.neardup`` gives each mesh a groupable key; ``mark_near_duplicates``
-  compares only assets that share a key (``near_duplicate_groups`` is the part a Dask job would run as
-  a groupby), and marks later copies ``duplicate`` with ``duplicate_of`` and ``similarity``.
+  compares only assets that share a key, each with the earlier ones (``NearDuplicateIndex``, which
+  a run also feeds while it normalizes, so it need not wait for the whole run before sampling), and
+  marks later copies ``duplicate`` with ``duplicate_of`` and ``similarity``.
 """
 
 from __future__ import annotations
@@ -159,34 +160,40 @@ def format_filter_report(rows: list[dict]) -> str:
 # --------------------------------------------------------------------------------------------- near-duplicates
 
 
-def near_duplicate_groups(records: list[dict]) -> dict[str, list[dict]]:
-    """ok records grouped by ``neardup.group_key``; only groups of two or more (in input order)."""
+def near_duplicate_candidates(records: list[dict]) -> list[dict]:
+    """The records the near-duplicate rule looks at (ok, with faces), in input order."""
+    return [r for r in sorted(records, key=lambda r: r["input_index"])
+            if r["status"] == AssetStatus.OK and r.get("n_faces")]
+
+
+def near_duplicate_group(record: dict) -> str:
+    """The group an asset is compared within (``neardup.group_key`` of its face count)."""
     from pipeline.geometry.neardup import group_key
 
-    groups: dict[str, list[dict]] = {}
-    for r in sorted(records, key=lambda r: r["input_index"]):
-        if r["status"] == AssetStatus.OK and r.get("n_faces"):
-            groups.setdefault(group_key(r["n_faces"]), []).append(r)
-    return {k: g for k, g in groups.items() if len(g) > 1}
+    return group_key(record["n_faces"])
 
 
-def mark_near_duplicates(records: list[dict], load_mesh) -> int:
+def mark_near_duplicates(records: list[dict], load_mesh, index=None) -> int:
     """Mark later near-duplicate copies ``duplicate`` (``duplicate_of``, ``similarity``, reason);
     ``load_mesh(record) -> (vertices, faces)`` is called only for assets that share a group key.
-    Returns how many were marked."""
-    from pipeline.geometry.neardup import find_near_duplicates
+    ``index``: a ``neardup.NearDuplicateIndex`` that already saw some of the assets (a run decides
+    them while it normalizes; their answers are reused). Returns how many were marked."""
+    from pipeline.geometry.neardup import NearDuplicateIndex
 
     for r in records:  # exact duplicates (same id or geometry hash) are copies with similarity 1
         if r["status"] == AssetStatus.DUPLICATE and r.get("similarity") is None:
             r["similarity"] = 1.0
+    index = NearDuplicateIndex() if index is None else index
+    by_id = {r["asset_id"]: r for r in records}
     n = 0
-    for group in near_duplicate_groups(records).values():
-        meshes = [load_mesh(r) for r in group]
-        for later, first, s in find_near_duplicates(meshes):
-            rec, orig = group[later], group[first]
-            rec["status"], rec["duplicate_of"], rec["similarity"] = AssetStatus.DUPLICATE, orig["asset_id"], s
-            rec["reason"] = f"near-duplicate (similarity {s:.4f}) of {orig['asset_id']} ({orig['source']})"
-            n += 1
+    for rec in near_duplicate_candidates(records):
+        found = index.add(rec["asset_id"], near_duplicate_group(rec), lambda rec=rec: load_mesh(rec))
+        if found is None:
+            continue
+        orig, s = by_id[found[0]], found[1]
+        rec["status"], rec["duplicate_of"], rec["similarity"] = AssetStatus.DUPLICATE, orig["asset_id"], s
+        rec["reason"] = f"near-duplicate (similarity {s:.4f}) of {orig['asset_id']} ({orig['source']})"
+        n += 1
     _point_at_firsts(records)
     return n
 

@@ -31,7 +31,9 @@ from pipeline.run.guard import run_guarded
 from pipeline.format.layout import file_digest
 from pipeline.io.inputs import AssetRef, expand_inputs
 from pipeline.run.normalize import NormalizeConfig, mark_duplicates, normalize_asset, preload
-from pipeline.run.curate import CurationConfig, apply_fidelity_filters, licence_rule, mark_near_duplicates
+from pipeline.geometry.neardup import NearDuplicateIndex
+from pipeline.run.curate import (CurationConfig, apply_fidelity_filters, licence_rule, mark_near_duplicates,
+                                 near_duplicate_group)
 from pipeline.eval.fidelity import FIDELITY_VERSION
 from pipeline.format.codec import SampleConfig, warm_up
 from pipeline.run.outdir import prepare_out_dir, remove_unlisted
@@ -208,9 +210,11 @@ def run(inputs: list[str], out_dir: str, config: RunConfig, executor=None, *, re
     todo = [r for r in distinct if r.work_key not in banned and _needs_run(norm_stage, r.work_key, retry_failed)]
     ran = {"normalize tasks run": len(todo)}
     sampled_early: set[str] = set()
-    if config.sample is not None and not config.curation.near_duplicates:
+    near = NearDuplicateIndex() if config.curation.near_duplicates else None
+    load_mesh = lambda key: fmt.decode_mesh_row(norm_stage.read_piece_row(norm_stage.location(key)))  # noqa: E731
+    if config.sample is not None:
         sampled_early = _normalize_then_sample(executor, distinct, todo, banned, norm_stage, out_dir, config,
-                                               retry_failed, progress)
+                                               retry_failed, progress, near, load_mesh)
     else:
         _run_stage(executor, normalize_task, todo, lambda r: r.work_key, norm_stage, (norm_stage, config.normalize),
                    lambda r, reason: _died_record(r, reason), "normalize", progress)
@@ -220,18 +224,22 @@ def run(inputs: list[str], out_dir: str, config: RunConfig, executor=None, *, re
     for r, ref in zip(records, refs):
         r["_key"] = ref.work_key
     mark_duplicates(records)
-    if config.curation.near_duplicates:
-        mark_near_duplicates(records, lambda r: fmt.decode_mesh_row(norm_stage.read_piece_row(norm_stage.location(r["_key"]))))
+    if near is not None:
+        mark_near_duplicates(records, lambda r: load_mesh(r["_key"]), index=near)
     ok = [r for r in records if r["status"] == AssetStatus.OK]
 
-    files = {"meshes": _pack(executor, ok, norm_stage, out_dir, layout.MESH_FILE,
-                             lambda r: 12 * (r["n_vertices"] + r["n_faces"]), config.shard_bytes,
-                             layout.MESH_ROW_GROUP, progress, key=lambda r: r["_key"])}
-    _assign(ok, files["meshes"], "mesh_file")
-
+    # both packs in one set of tasks: the meshes file(s) and the shards run side by side
+    packs = [("meshes", _pack_jobs(ok, norm_stage, out_dir, layout.MESH_FILE, lambda r: 12 * (r["n_vertices"] + r["n_faces"]),
+                                   config.shard_bytes, layout.MESH_ROW_GROUP, key=lambda r: r["_key"]))]
     if config.sample is not None:
-        files["shards"], ran["sample tasks run"] = _run_sample(executor, records, norm_stage, out_dir, config,
-                                                               retry_failed, progress, sampled_early)
+        sample_stage, sampled, ran["sample tasks run"] = _run_sample(executor, records, norm_stage, out_dir, config,
+                                                                     retry_failed, progress, sampled_early)
+        packs.append(("shards", _pack_jobs(sampled, sample_stage, out_dir, layout.SHARD_FILE, lambda r: r["row_bytes"],
+                                           config.shard_bytes, fmt.SHARD_ROW_GROUP, key=lambda r: r["asset_id"])))
+    files = _run_packs(executor, packs, progress)
+    _assign(ok, files["meshes"], "mesh_file")
+    if config.sample is not None:
+        _assign(sampled, files["shards"], "shard_file")
 
     _write_assets(out_dir, records)
     manifest = _manifest(records, files, config)
@@ -283,14 +291,15 @@ def stage_job(job: tuple, norm_args: tuple, sample_args: tuple) -> list[dict]:
 
 
 def _normalize_then_sample(executor, distinct, todo, banned, norm_stage, out_dir, config: RunConfig, retry_failed,
-                           progress) -> set[str]:
+                           progress, near: NearDuplicateIndex | None = None, load_mesh=None) -> set[str]:
     """Normalize ``todo`` and sample each asset as soon as its status is final, on one task queue.
 
-    An asset's duplicate status depends only on the assets before it in input order, so once
-    every earlier input is normalized it is known: the asset is queued for sampling then, while
-    later assets still normalize (no barrier between the stages, no worker idle at the tail of
-    normalize). Returns the asset ids sampled here; the sample phase does the rest (none, unless a
-    curation rule needs the whole run first).
+    An asset's duplicate status (exact, and near with ``near``: ``load_mesh(work key)`` gives its
+    normalized mesh) depends only on the assets before it in input order, so once every earlier
+    input is normalized it is known: the asset is queued for sampling then, while later assets
+    still normalize (no barrier between the stages, no worker idle at the tail of normalize).
+    Returns the asset ids sampled here; the sample phase does the rest (those whose sampling died
+    in a batch, and with ``--retry-failed`` nothing else).
     """
     from collections import deque
 
@@ -317,6 +326,9 @@ def _normalize_then_sample(executor, distinct, todo, banned, norm_stage, out_dir
             if rec["status"] != AssetStatus.OK or not geometry or geometry in seen_geometry:
                 continue
             seen_geometry.add(geometry)
+            if near is not None and rec.get("n_faces") and \
+                    near.add(aid, near_duplicate_group(rec), lambda key=key: load_mesh(key)) is not None:
+                continue
             if aid not in sampled and _needs_run(sample_stage, aid, retry_failed):
                 sampled.add(aid)
                 jobs.append(("sample", [(aid, norm_stage.location(key))]))
@@ -357,7 +369,9 @@ def _died_record(ref: AssetRef, reason: str) -> dict:
 
 
 def _run_sample(executor, records, norm_stage, out_dir, config: RunConfig, retry_failed, progress,
-                sampled_early: set[str] = frozenset()) -> tuple[list[dict], int]:
+                sampled_early: set[str] = frozenset()) -> tuple["StageDir", list[dict], int]:
+    """Sample the ok assets not sampled yet, merge the sample records into ``records`` and apply the
+    fidelity filters. Returns (the sample stage, the records to pack, how many were sampled in all)."""
     stage = StageDir(out_dir, "sample", config.sample_key(), fmt.SHARD_SCHEMA)
     stage.load()
     ok = [r for r in records if r["status"] == AssetStatus.OK]
@@ -371,11 +385,7 @@ def _run_sample(executor, records, norm_stage, out_dir, config: RunConfig, retry
             r["status"], r["reason"] = AssetStatus.FAILED, rec["reason"]
         r.update({k: v for k, v in rec.items() if k not in ("status", "reason")})
     apply_fidelity_filters(ok, config.curation)
-    sampled = [r for r in ok if r["status"] == AssetStatus.OK]
-    shards = _pack(executor, sampled, stage, out_dir, layout.SHARD_FILE, lambda r: r["row_bytes"],
-                   config.shard_bytes, fmt.SHARD_ROW_GROUP, progress, key=lambda r: r["asset_id"])
-    _assign(sampled, shards, "shard_file")
-    return shards, len(todo) + len(sampled_early)
+    return stage, [r for r in ok if r["status"] == AssetStatus.OK], len(todo) + len(sampled_early)
 
 
 def _assign(records: list[dict], files: list[dict], column: str) -> None:
@@ -418,7 +428,9 @@ def pack_groups(sizes: list[int], target: int) -> list[range]:
     return groups
 
 
-def _pack(executor, records, stage, out_dir, name_format, size_of, target, row_group, progress, key) -> list[dict]:
+def _pack_jobs(records, stage, out_dir, name_format, size_of, target, row_group, key) -> list[dict]:
+    """The pack tasks of one stage: the records (in input order) cut into files of about ``target``
+    bytes (``pack_groups``), each job naming its file, members and piece locations."""
     records = sorted(records, key=lambda r: r["input_index"])
     folder = name_format.split("/", 1)[0]
     previous = {f["path"]: f for f in _previous_files(out_dir).get(folder, [])}
@@ -427,15 +439,29 @@ def _pack(executor, records, stage, out_dir, name_format, size_of, target, row_g
         rel = name_format.format(n)
         keys = [key(records[i]) for i in group]
         jobs.append({"path": rel, "abs_path": os.path.join(out_dir, rel), "keys": keys,
-                     "locations": [stage.location(k) for k in keys],
+                     "bytes": sum(size_of(records[i]) for i in group),
+                     "locations": [stage.location(k) for k in keys], "stage": stage, "row_group": row_group,
                      "asset_ids": [records[i]["asset_id"] for i in group], "previous": previous.get(rel)})
+    return jobs
+
+
+def pack_job(item: tuple[str, dict]) -> dict:
+    """Worker side of one (folder, :func:`_pack_jobs` job)."""
+    job = item[1]
+    return pack_task(job, job["stage"], job["row_group"])
+
+
+def _run_packs(executor, packs: list[tuple[str, list[dict]]], progress: bool) -> dict[str, list[dict]]:
+    """Run every stage's pack jobs as one set of tasks, largest first; {folder: file entries in order}."""
+    jobs = sorted(((folder, j) for folder, js in packs for j in js), key=lambda fj: -fj[1]["bytes"])
     done = {}
-    for job, info in _tasks(executor, pack_task, jobs, stage, row_group, key=lambda j: name_hash(j["path"] + ":" + _members_hash(j["asset_ids"])),
-                            desc=f"pack {folder}", progress=progress, unit="file"):
+    for (folder, job), info in _tasks(executor, pack_job, jobs,
+                                      key=lambda fj: name_hash(fj[1]["path"] + ":" + _members_hash(fj[1]["asset_ids"])),
+                                      desc="pack", progress=progress, unit="file"):
         if isinstance(info, TaskDied):
             raise RuntimeError(f"packing {job['path']} failed: {info.reason}")
         done[job["path"]] = {**info, "_asset_ids": job["asset_ids"]}
-    return [done[j["path"]] for j in jobs]
+    return {folder: [done[j["path"]] for j in js] for folder, js in packs}
 
 
 def _previous_files(out_dir: str) -> dict:

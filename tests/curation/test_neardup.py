@@ -119,3 +119,28 @@ def test_shared_corpus_distinct_assets_not_merged(corpus, tmp_path):
     meshes = _all_meshes(out)
     assert len(meshes) >= 40
     assert find_near_duplicates(meshes) == []
+
+
+def test_shards_run_samples_no_near_duplicate(tmp_path):
+    """In a `lato shards` run the near-duplicate rule is decided while later inputs still
+    normalize: a copy is marked before it would be sampled, so only originals are sampled and packed."""
+    import json
+
+    import pyarrow.parquet as pq
+
+    rng = np.random.default_rng(1)
+    src = SAMPLE_CORPUS / ORIGINALS[0]
+    folder = tmp_path / "copies"
+    folder.mkdir()
+    copies = _copies(src, folder, rng)[:3]
+    out = tmp_path / "out"
+    assert main(["shards", str(src), *copies, "--out", str(out), "--points", "2000", "--workers", "0", "--quiet"]) == 0
+    records = {r["path"]: r for r in layout.read_assets(str(out))}
+    assert records[str(src)]["status"] == "ok"
+    for c in copies:
+        assert records[c]["status"] == "duplicate" and records[c]["duplicate_of"] == records[str(src)]["asset_id"], c
+    with open(out / "run.json") as fh:
+        assert json.load(fh)["summary"]["sample tasks run"] == 1
+    ids = [a for f in sorted((out / "shards").glob("*.parquet")) for a in pq.read_table(f, columns=["asset_id"])
+           .column("asset_id").to_pylist()]
+    assert ids == [records[str(src)]["asset_id"]]
