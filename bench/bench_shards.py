@@ -7,7 +7,9 @@ before the run starts), everything else is in: normalize, sample + labels, packi
 Prints, per worker count, the median wall seconds of N runs (and every run), assets per second,
 assets per second per core and the mean per-asset compute time, so the orchestration overhead is
 visible; then the 2-vs-1 speedup of the medians, with the machine's load average before and after
-(the CPU may be shared: compare figures taken at the same load).
+(the CPU may be shared: compare figures taken at the same load). It also prints how much slower the
+per-asset compute gets with 2 workers, and the machine's own 2-process speed-up on a memory-bound and
+a CPU-bound kernel (no pipeline code), so the machine's share of a missed target is visible.
 """
 
 from __future__ import annotations
@@ -78,6 +80,50 @@ def breakdown(config: RunConfig) -> None:
         print(f"  {tottime:6.2f} s  {calls:5d} calls  {name}")
 
 
+def _stream_kernel(_) -> float:
+    """Memory-bound work like the pipeline's kernels (streaming a 64 MB array): seconds."""
+    import time
+
+    import numpy as np
+
+    a = np.random.default_rng(0).random(8_000_000)
+    t = time.perf_counter()
+    for _ in range(20):
+        a = a * 1.0001 + 0.5
+    return time.perf_counter() - t
+
+
+def _python_kernel(_) -> float:
+    """CPU-bound pure-Python work: seconds."""
+    import time
+
+    t = time.perf_counter()
+    x = 0
+    for i in range(4_000_000):
+        x += i * i
+    return time.perf_counter() - t
+
+
+def machine_ceiling() -> dict:
+    """What this machine gives two processes, without any pipeline code: for a memory-bound and a
+    CPU-bound kernel, the 2-process speed-up over 1 (4 tasks each). On a VM whose cores share memory
+    bandwidth with busy neighbours the first can be far below 2 while the second is near it."""
+    import multiprocessing as mp
+    import time
+
+    out = {}
+    for name, fn in (("memory-bound", _stream_kernel), ("cpu-bound", _python_kernel)):
+        wall = {}
+        for n in (1, 2):
+            with mp.get_context("fork").Pool(n) as pool:
+                pool.map(fn, range(n))  # start-up
+                t = time.perf_counter()
+                pool.map(fn, range(4))
+                wall[n] = time.perf_counter() - t
+        out[name] = wall[1] / wall[2]
+    return out
+
+
 def timeline(config: RunConfig, workers: int = 2) -> None:
     """One warmed run on ``workers`` workers with Dask's task stream recorded: per worker, busy
     seconds by task kind and idle seconds, and the run's wall time split into the span where tasks
@@ -110,7 +156,7 @@ def timeline(config: RunConfig, workers: int = 2) -> None:
                 spans.append((ss["start"], ss["stop"], task["worker"], kind, task["key"]))
     spans.sort()
     wall = t1 - t0
-    first, last = spans[0][0] - t0, spans[-1][1] - t0
+    first, last = spans[0][0] - t0, max(b for _, b, *_ in spans) - t0
     print(f"{workers} workers, {sum(summary.counts.values())} assets: wall {wall:.2f} s; tasks ran from "
           f"{first:.2f} s to {last:.2f} s; driver alone before {first:.2f} s, after {wall - last:.2f} s")
     for w, kinds in sorted(busy.items()):
@@ -139,11 +185,13 @@ def main() -> None:
         timeline(config, args.timeline)
         return
     load_before = os.getloadavg()
+    ceiling_before = machine_ceiling()
     median = {}
     for rnd in range(2):  # 1, 2, 1, 2 workers: drifts in the machine's load hit both alike
         for workers in (1, 2):
             median.setdefault(workers, []).extend(runs(workers, config, (args.repeats + 1 - rnd) // 2))
     load_after = os.getloadavg()
+    ceiling_after = machine_ceiling()
     print(f"bundled corpus, K = {args.points}, median of {args.repeats} runs per worker count, cores on machine: "
           f"{os.cpu_count()}, load average before {load_before[0]:.2f} after {load_after[0]:.2f}")
     print(f"{'workers':>7s} {'wall s':>8s} {'assets/s':>9s} {'assets/s/core':>14s} {'compute s/asset':>16s}  every run (s)")
@@ -155,6 +203,13 @@ def main() -> None:
               f"{t['mean per-asset compute seconds']:16.3f}  {' '.join(str(x['wall seconds']) for x in timings)}")
     speedup = mid[1]["wall seconds"] / mid[2]["wall seconds"]
     print(f"speedup 2 workers vs 1 (medians): {speedup:.2f}x (target >= 1.8x)")
+    inflation = mid[2]["mean per-asset compute seconds"] / mid[1]["mean per-asset compute seconds"]
+    print(f"per-asset compute (timed inside the tasks) is {inflation:.2f}x slower with 2 workers than with 1; "
+          f"with it held at the 1-worker time the speed-up would be {speedup * inflation:.2f}x (what the "
+          f"orchestration allows)")
+    for name in ceiling_before:
+        print(f"this machine, no pipeline code, 2 processes vs 1, {name} kernel: {ceiling_before[name]:.2f}x before, "
+              f"{ceiling_after[name]:.2f}x after")
 
 
 if __name__ == "__main__":

@@ -177,7 +177,7 @@ class StageDir:
         parts = []
         for e in locations:
             if e["p"] not in files:
-                files[e["p"]] = pq.ParquetFile(os.path.join(self.root, e["p"]))
+                files[e["p"]] = pq.ParquetFile(os.path.join(self.root, e["p"]), memory_map=True)
             parts.append(files[e["p"]].read_row_group(e["i"]))
         for f in files.values():
             f.close()
