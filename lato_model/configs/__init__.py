@@ -44,6 +44,7 @@ class VAEConfig:
     context_pool: int = 1              # cross-attention context: z mean-pooled over pool^3 blocks (1: z itself)
     child_embedding: bool = True       # learned embedding of the child octant added after subdivision
     connection_hidden: int = 64        # connection head MLP [h_i, h_j] -> hidden -> 1
+    connection_offset: bool = False    # also feed the pair's voxel offset and squared distance (ours, not the paper's)
     # loss
     asl_gamma_neg: float = 4.0
     asl_gamma_pos: float = 0.0         # the paper; the released code uses 1

@@ -37,7 +37,8 @@ class TVoxelVAE(nn.Module):
         self.stages = nn.ModuleList(
             UpsampleRefine(dims[i], dims[i + 1], cfg.latent_channels, cfg.heads, cfg.window, cfg.stage_cross_blocks,
                            cfg.mlp_ratio, cfg.child_embedding) for i in range(cfg.levels))
-        self.connection = ConnectionHead(dims[-1], cfg.latent_channels, cfg.heads, cfg.connection_hidden)
+        self.connection = ConnectionHead(dims[-1], cfg.latent_channels, cfg.heads, cfg.connection_hidden,
+                                         cfg.connection_offset)
 
     # ------------------------------------------------------------------ encoder
 

@@ -122,28 +122,45 @@ class ConnectionHead(nn.Module):
     h = v + CrossAttn(LN(v), z); a pair (i, j) scores l_ij = MLP(h_i ⊕ h_j) (one hidden layer, the
     first layer split as A h_i + B h_j), and the edge logit is the average (l_ij + l_ji) / 2, so it is
     invariant to the pair's order (the paper averages the two outputs; we average the logits, which
-    is the released code's sum of logits up to a factor 2)."""
+    is the released code's sum of logits up to a factor 2).
 
-    def __init__(self, dim: int, latent_dim: int, heads: int, hidden: int):
+    With ``offset`` (ours, not the paper's) the first layer also takes the pair's geometry: D Δ_ij +
+    r |Δ_ij|², Δ_ij the voxel offset from i to j in units of ``OFFSET_UNIT`` voxels (Δ_ji = −Δ_ij, so
+    the average stays order-invariant). Near non-edges (a quad's other diagonal, a vertex two rings
+    away) are what the head gets wrong, and telling them apart from the features alone needs the
+    MLP to recover the offset from two absolute position codes."""
+
+    OFFSET_UNIT = 8.0
+
+    def __init__(self, dim: int, latent_dim: int, heads: int, hidden: int, offset: bool = False):
         super().__init__()
         self.norm = nn.LayerNorm(dim)
         self.cross = SparseCrossAttention(dim, latent_dim, heads)
         self.norm_out = nn.LayerNorm(dim)
         self.fc_i = nn.Linear(dim, hidden)
         self.fc_j = nn.Linear(dim, hidden, bias=False)
+        self.fc_offset = nn.Linear(3, hidden, bias=False) if offset else None
+        self.fc_dist = nn.Linear(1, hidden, bias=False) if offset else None
         self.out = nn.Linear(hidden, 1)
 
-    def features(self, vertices: SparseTensor, z: SparseTensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(N, hidden) halves A h_i (with the bias) and B h_j of the first layer, for :meth:`score`."""
+    def features(self, vertices: SparseTensor, z: SparseTensor) -> tuple:
+        """(N, hidden) halves A h_i (with the bias) and B h_j of the first layer, and the vertices'
+        positions in offset units (None without ``offset``), for :meth:`score`."""
         h = vertices.feats + self.cross(vertices.replace(self.norm(vertices.feats)), z).feats
         h = self.norm_out(h)
-        return self.fc_i(h), self.fc_j(h)
+        pos = vertices.coords[:, 1:].to(h.dtype) / self.OFFSET_UNIT if self.fc_offset is not None else None
+        return self.fc_i(h), self.fc_j(h), pos
 
-    def score(self, feats: tuple[torch.Tensor, torch.Tensor], pairs: torch.Tensor) -> torch.Tensor:
+    def score(self, feats: tuple, pairs: torch.Tensor) -> torch.Tensor:
         """(P,) symmetric edge logits of (P, 2) int64 vertex-row pairs."""
-        a, b = feats
+        a, b, pos = feats
         i, j = pairs[:, 0], pairs[:, 1]
         act = torch.nn.functional.gelu
-        l_ij = self.out(act(a[i] + b[j], approximate="tanh")).squeeze(1)
-        l_ji = self.out(act(a[j] + b[i], approximate="tanh")).squeeze(1)
+        x_ij, x_ji = a[i] + b[j], a[j] + b[i]
+        if pos is not None:
+            delta = pos[j] - pos[i]
+            d, r = self.fc_offset(delta), self.fc_dist(delta.square().sum(1, keepdim=True))
+            x_ij, x_ji = x_ij + d + r, x_ji - d + r
+        l_ij = self.out(act(x_ij, approximate="tanh")).squeeze(1)
+        l_ji = self.out(act(x_ji, approximate="tanh")).squeeze(1)
         return 0.5 * (l_ij + l_ji)

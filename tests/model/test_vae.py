@@ -81,7 +81,12 @@ def test_batch_contract_violations_are_named(model, batch):
         model(dict(batch, child_masks_0=masks))
 
 
-def test_connection_head_is_order_invariant(model, batch):
+@pytest.mark.parametrize("offset", [False, True])
+def test_connection_head_is_order_invariant(batch, offset):
+    import dataclasses
+
+    torch.manual_seed(0)
+    model = TVoxelVAE(dataclasses.replace(load_config("tiny"), connection_offset=offset))
     z = model.encode_latents(batch)
     verts = SparseTensor(batch["vertex_voxels_1"], torch.randn(len(batch["vertex_voxels_1"]), 32), 32, 2)
     feats = model.connection.features(verts, model.context(z))
