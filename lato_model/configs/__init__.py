@@ -37,6 +37,7 @@ class VAEConfig:
     window: int = 8                    # attention window (voxels per axis), shifted by window/2 on odd blocks
     mlp_ratio: float = 4.0
     latent_channels: int = 16
+    logvar_init: float = 0.0           # initial bias of the encoder's log-variance output (0: sigma = 1 at init)
     # decoder
     prune_hidden: int = 192            # level-0 pruning head MLP hidden width
     stage_widths: list = field(default_factory=lambda: [64, 48])  # one per stage

@@ -35,6 +35,9 @@ class TVoxelEncoder(nn.Module):
         self.blocks = swin_blocks(cfg.width, cfg.heads, cfg.window, cfg.encoder_blocks, cfg.mlp_ratio)
         self.norm = nn.LayerNorm(cfg.width)
         self.head = nn.Linear(cfg.width, 2 * cfg.latent_channels)
+        if cfg.logvar_init:  # sigma = exp(logvar_init / 2) at init: below 1 the decoder can read z from the start
+            with torch.no_grad():
+                self.head.bias[cfg.latent_channels:].fill_(cfg.logvar_init)
 
     def forward(self, features: torch.Tensor, point_voxel: torch.Tensor, active: SparseTensor):
         """features (K, 15), point_voxel (K,) rows of ``active`` (coords (A, 4)). Returns mean, logvar (A, C)."""

@@ -50,6 +50,17 @@ def test_encoder_shapes(model, batch):
     torch.testing.assert_close(z1.feats, z.feats[: len(z1)], atol=1e-5, rtol=1e-5)  # independent of batching
 
 
+def test_logvar_init_sets_the_initial_posterior_width(batch):
+    import dataclasses
+
+    for init in (0.0, -4.0):
+        torch.manual_seed(0)
+        model = TVoxelVAE(dataclasses.replace(load_config("tiny"), logvar_init=init))
+        with torch.no_grad():
+            _, _, logvar = model.encode(batch, noise_seed=0)
+        assert abs(float(logvar.mean()) - init) < 0.5, (init, float(logvar.mean()))
+
+
 def test_subdivide_children_sorted_with_parent_and_bit():
     coords = torch.tensor([[0, 0, 0, 1], [0, 1, 0, 0], [1, 0, 0, 0]], dtype=torch.int32)
     parents = SparseTensor(coords, torch.zeros(3, 4), 4)
