@@ -2,7 +2,7 @@
 forward pass of the paper config on one real asset at 128^3 (time and peak memory), to plan a GPU run.
 
     .venv/bin/python bench/bench_vae.py [--manifest out/vae-data8] [--run out/vae-compact] [--steps 10]
-        [--paper-manifest out/sample] [--paper-asset d94e556e] [--threads 1] [--skip-paper]
+        [--paper-manifest out/sample] [--paper-asset d94e556e] [--threads 1] [--skip-paper] [--edge-sweep]
 
 Wall and process-CPU seconds are both printed: on a shared machine the wall clock includes time the
 process waited for a core. Peak memory is the process's peak resident set size (ru_maxrss).
@@ -75,6 +75,46 @@ def bench_reconstruct(manifest: str, run: str) -> None:
           f"{statistics.median(wall):.2f} s wall, {statistics.median(cpu):.2f} s CPU per asset over {len(wall)} assets")
 
 
+def edge_sweep(manifest: str, run: str, thresholds=(0.45, 0.6, 0.75, 0.9)) -> None:
+    """Edge quality of a trained run against the labels: median edge F1 per edge threshold, and
+    where the false edges lie (the neighbour rank of a false edge's far end among the decoded
+    vertices, 1 = nearest: low ranks are near non-edges, high ones the mid-range pairs that only
+    all-pairs scoring meets)."""
+    import numpy as np
+
+    from pipeline.eval.metrics import vertex_edge_metrics
+    from pipeline.geometry.labels import linear_keys
+
+    model, payload = load_run(run)
+    cfg = model.cfg
+    res = cfg.base_resolution << cfg.levels
+    loader = make_loader(manifest, cfg, shuffle=False, batch_size=1, drop_last=False)
+    f1 = {t: [] for t in thresholds}
+    print(f"edges of {run} (step {payload['step']}) on {manifest}:")
+    for batch in loader:
+        pred = model.reconstruct(batch, edge_threshold=min(thresholds))[0]
+        gt, ge = batch[f"vertex_voxels_{cfg.levels}"][:, 1:].numpy(), batch["edges"].numpy()
+        for t in thresholds:
+            keep = pred["edge_probs"] >= t
+            f1[t].append(vertex_edge_metrics(pred["vertex_voxels"], pred["edges"][keep], gt, ge)["edge_f1"])
+        v, e = pred["vertex_voxels"], pred["edges"][pred["edge_probs"] >= cfg.edge_threshold]
+        kg, kv = linear_keys(gt, res), linear_keys(v, res)  # label keys are sorted
+        pos = np.minimum(np.searchsorted(kg, kv), len(kg) - 1)
+        rows = np.where(kg[pos] == kv, pos, -1)
+        gkeys = set((ge[:, 0] * len(gt) + ge[:, 1]).tolist())
+        a, b = rows[e[:, 0]], rows[e[:, 1]]
+        lo, hi = np.minimum(a, b), np.maximum(a, b)
+        false = np.array([x < 0 or k not in gkeys for x, k in zip(lo, (lo * len(gt) + hi).tolist())], bool)
+        c = torch.as_tensor(v, dtype=torch.float32)
+        rank = torch.cdist(c, c).argsort(1).argsort(1).numpy()  # rank[i, j]: place of j among i's neighbours
+        fe = e[false]
+        r = np.minimum(rank[fe[:, 0], fe[:, 1]], rank[fe[:, 1], fe[:, 0]]) if len(fe) else np.zeros(0)
+        q = np.percentile(r, [10, 50, 90]).round(0).astype(int).tolist() if len(r) else "-"
+        print(f"  {batch['asset_id'][0][:8]}: {len(gt)} label vertices, {len(v)} decoded, {len(e)} edges at "
+              f"{cfg.edge_threshold}, {int(false.sum())} false; false-edge neighbour rank p10/p50/p90 {q}")
+    print("  median edge F1 by threshold: " + ", ".join(f"{t}: {np.median(f1[t]):.3f}" for t in thresholds))
+
+
 def bench_paper(manifest: str, asset: str) -> None:
     cfg = load_config("paper")
     loader = make_loader(manifest, cfg, shuffle=False, batch_size=1, drop_last=False)
@@ -104,10 +144,15 @@ def main() -> None:
     ap.add_argument("--paper-asset", default="d94e556e")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--skip-paper", action="store_true")
+    ap.add_argument("--edge-sweep", action="store_true",
+                    help="only: RUN's median edge F1 per edge threshold and where its false edges lie")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     print(f"torch {torch.__version__}, {args.threads} thread(s), {os.cpu_count()} cores, load average "
           f"{os.getloadavg()[0]:.1f}")
+    if args.edge_sweep:
+        edge_sweep(args.manifest, args.run)
+        return
     bench_train(args.manifest, args.steps)
     if os.path.exists(os.path.join(args.run, "checkpoint.pt")):
         bench_reconstruct(args.manifest, args.run)
