@@ -18,7 +18,7 @@ from lato_model.configs import VAEConfig
 from lato_model.models.vae_blocks import (ConnectionHead, PruneHead, TVoxelEncoder, UpsampleRefine, subset,
                                           swin_blocks)
 from lato_model.models.vae_losses import asymmetric_loss, balanced_item_mean, bce, item_mean, kl_divergence
-from lato_model.sparse import AbsolutePositionEmbedder, SparseTensor, linear_keys, segment_mean
+from lato_model.sparse import AbsolutePositionEmbedder, SparseTensor, find_sorted, linear_keys, segment_mean
 
 
 class TVoxelVAE(nn.Module):
@@ -131,7 +131,7 @@ class TVoxelVAE(nn.Module):
         conn = self.connection.features(parents, ctx)
         pairs, labels = batch["pairs"], batch["pair_labels"]
         if cfg.hard_negatives > 0:
-            pairs, labels = self._with_hard_negatives(conn, parents, pairs, labels, batch["edges"],
+            pairs, labels = self._with_hard_negatives(conn, parents, pairs, batch["edges"],
                                                       0 if noise_seed is None else noise_seed, batch["asset_id"])
         conn_loss = bce(self.connection.score(conn, pairs), labels)
         terms["connection"] = item_mean(conn_loss, parents.batch[pairs[:, 0]], nb)
@@ -142,8 +142,8 @@ class TVoxelVAE(nn.Module):
         return terms
 
     @torch.no_grad()
-    def _with_hard_negatives(self, conn, vertices: SparseTensor, pairs: torch.Tensor, labels: torch.Tensor,
-                             edges: torch.Tensor, seed: int, asset_ids: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
+    def _with_hard_negatives(self, conn, vertices: SparseTensor, pairs: torch.Tensor, edges: torch.Tensor, seed: int,
+                             asset_ids: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
         """The loader's pairs united with each item's ``hard_negatives`` x n highest-scoring non-edges,
         scored by the current head, among a pool of ``hard_pool`` x n candidates drawn at random from
         those :meth:`decode` scores (all pairs up to ``all_pairs_max_vertices`` vertices, else kNN).
@@ -177,11 +177,11 @@ class TVoxelVAE(nn.Module):
             cand = cand.to(pairs.device) + lo
             keys = cand[:, 0] * n_all + cand[:, 1]
             scores = torch.cat([self.connection.score(conn, chunk) for chunk in cand.split(cfg.pair_chunk)])
-            scores[_isin_sorted(keys, ekeys)] = -torch.inf
+            scores[find_sorted(ekeys, keys) >= 0] = -torch.inf
             top = scores.topk(min(cfg.hard_negatives * n, len(keys))).indices
             mined.append(keys[top[torch.isfinite(scores[top])]])
         keys = torch.unique(torch.cat(mined))  # sorted
-        return torch.stack([keys // n_all, keys % n_all], 1), _isin_sorted(keys, ekeys).to(labels.dtype)
+        return torch.stack([keys // n_all, keys % n_all], 1), (find_sorted(ekeys, keys) >= 0).float()
 
     def _prune_loss(self, logits, target, item, nb):
         loss = bce(logits, target)
@@ -238,14 +238,6 @@ def _item_generator(seed: int, asset_id: str) -> torch.Generator:
 def _item_noise(seed: int, asset_id: str, shape: tuple[int, int]) -> torch.Tensor:
     """Standard normal noise from :func:`_item_generator`."""
     return torch.randn(shape, generator=_item_generator(seed, asset_id))
-
-
-def _isin_sorted(keys: torch.Tensor, sorted_ref: torch.Tensor) -> torch.Tensor:
-    """(N,) bool: which ``keys`` occur in the sorted 1-D ``sorted_ref``."""
-    if len(sorted_ref) == 0:
-        return torch.zeros(len(keys), dtype=torch.bool, device=keys.device)
-    pos = torch.searchsorted(sorted_ref, keys).clamp(max=len(sorted_ref) - 1)
-    return sorted_ref[pos] == keys
 
 
 def _top1_per_group(logits: torch.Tensor, group: torch.Tensor, n_groups: int) -> torch.Tensor:

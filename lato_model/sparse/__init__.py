@@ -9,11 +9,11 @@
 from lato_model.sparse.attention import (Groups, SparseCrossAttention, SparseSelfAttention, batch_groups, bucketed_self_attention, make_buckets, window_buckets,
                                          grouped_attention, make_groups, window_groups)
 from lato_model.sparse.conv import OFFSETS_3, SparseConv3d, SparseLinear, neighbour_map
-from lato_model.sparse.tensor import SparseTensor, linear_keys, lookup_rows, segment_mean
+from lato_model.sparse.tensor import SparseTensor, find_sorted, linear_keys, lookup_rows, segment_mean
 from lato_model.sparse.transformer import (AbsolutePositionEmbedder, FeedForward, SparseTransformerBlock,
                                            SparseTransformerCrossBlock)
 
-__all__ = ["SparseTensor", "linear_keys", "lookup_rows", "segment_mean", "SparseConv3d", "SparseLinear",
+__all__ = ["SparseTensor", "find_sorted", "linear_keys", "lookup_rows", "segment_mean", "SparseConv3d", "SparseLinear",
            "neighbour_map", "OFFSETS_3", "SparseSelfAttention", "SparseCrossAttention", "Groups", "make_groups",
            "window_groups", "batch_groups", "grouped_attention", "SparseTransformerBlock",
            "SparseTransformerCrossBlock", "AbsolutePositionEmbedder", "FeedForward"]

@@ -110,16 +110,20 @@ class SparseTensor:
         return out.permute(0, 4, 1, 2, 3).contiguous()
 
 
+def find_sorted(sorted_keys: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+    """(M,) int64 positions of the (M,) keys ``q`` in the sorted 1-D ``sorted_keys``; -1 if absent."""
+    if len(sorted_keys) == 0:
+        return torch.full((len(q),), -1, dtype=torch.long, device=q.device)
+    pos = torch.searchsorted(sorted_keys, q).clamp(max=len(sorted_keys) - 1)
+    return torch.where(sorted_keys[pos] == q, pos, torch.full_like(pos, -1))
+
+
 def lookup_rows(sorted_keys: torch.Tensor, coords: torch.Tensor, resolution: int) -> torch.Tensor:
     """(M,) int64 rows of (M, 4) query coords among ``sorted_keys`` (see :func:`linear_keys`); -1 if absent."""
     c = coords.long()
     inside = ((c[:, 1:] >= 0) & (c[:, 1:] < resolution)).all(1)
-    q = linear_keys(c.clamp(0, resolution - 1), resolution)
-    if len(sorted_keys) == 0:
-        return torch.full((len(c),), -1, dtype=torch.long, device=c.device)
-    pos = torch.searchsorted(sorted_keys, q).clamp(max=len(sorted_keys) - 1)
-    hit = inside & (sorted_keys[pos] == q)
-    return torch.where(hit, pos, torch.full_like(pos, -1))
+    rows = find_sorted(sorted_keys, linear_keys(c.clamp(0, resolution - 1), resolution))
+    return torch.where(inside, rows, torch.full_like(rows, -1))
 
 
 def segment_mean(values: torch.Tensor, index: torch.Tensor, n: int) -> torch.Tensor:

@@ -160,10 +160,14 @@ def format_filter_report(rows: list[dict]) -> str:
 # --------------------------------------------------------------------------------------------- near-duplicates
 
 
+def is_near_duplicate_candidate(record: dict) -> bool:
+    """Whether the near-duplicate rule looks at an asset: ok (not an exact copy), with faces."""
+    return record["status"] == AssetStatus.OK and bool(record.get("n_faces"))
+
+
 def near_duplicate_candidates(records: list[dict]) -> list[dict]:
-    """The records the near-duplicate rule looks at (ok, with faces), in input order."""
-    return [r for r in sorted(records, key=lambda r: r["input_index"])
-            if r["status"] == AssetStatus.OK and r.get("n_faces")]
+    """The records the near-duplicate rule looks at, in input order."""
+    return [r for r in sorted(records, key=lambda r: r["input_index"]) if is_near_duplicate_candidate(r)]
 
 
 def near_duplicate_group(record: dict) -> str:

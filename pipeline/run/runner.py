@@ -32,8 +32,8 @@ from pipeline.format.layout import file_digest
 from pipeline.io.inputs import AssetRef, expand_inputs
 from pipeline.run.normalize import NormalizeConfig, mark_duplicates, normalize_asset, preload
 from pipeline.geometry.neardup import NearDuplicateIndex
-from pipeline.run.curate import (CurationConfig, apply_fidelity_filters, licence_rule, mark_near_duplicates,
-                                 near_duplicate_group)
+from pipeline.run.curate import (CurationConfig, apply_fidelity_filters, is_near_duplicate_candidate, licence_rule,
+                                 mark_near_duplicates, near_duplicate_group)
 from pipeline.eval.fidelity import FIDELITY_VERSION
 from pipeline.format.codec import SampleConfig, warm_up
 from pipeline.run.outdir import prepare_out_dir, remove_unlisted
@@ -164,12 +164,13 @@ def sample_task(batch: list[tuple], meshes: StageDir, stage: StageDir, config: S
     return entries
 
 
-def pack_task(job: dict, stage: StageDir, row_group: int) -> dict:
-    """Worker side: concatenate committed rows into one file.
+def pack_task(job: dict) -> dict:
+    """Worker side: concatenate committed rows of ``job["stage"]`` into one file (a :func:`_pack_jobs` job).
 
     Skipped only when the file the previous manifest lists has the same members, was made from the
     same stage folder (same config, code and library versions: ``stage``) and still has its checksum.
     """
+    stage, row_group = job["stage"], job["row_group"]
     path = job["abs_path"]
     members = job["asset_ids"]
     previous = job.get("previous")
@@ -326,7 +327,7 @@ def _normalize_then_sample(executor, distinct, todo, banned, norm_stage, out_dir
             if rec["status"] != AssetStatus.OK or not geometry or geometry in seen_geometry:
                 continue
             seen_geometry.add(geometry)
-            if near is not None and rec.get("n_faces") and \
+            if near is not None and is_near_duplicate_candidate(rec) and \
                     near.add(aid, near_duplicate_group(rec), lambda key=key: load_mesh(key)) is not None:
                 continue
             if aid not in sampled and _needs_run(sample_stage, aid, retry_failed):
@@ -435,29 +436,21 @@ def _pack_jobs(records, stage, out_dir, name_format, size_of, target, row_group,
     folder = name_format.split("/", 1)[0]
     previous = {f["path"]: f for f in _previous_files(out_dir).get(folder, [])}
     jobs = []
-    for n, group in enumerate(pack_groups([size_of(r) for r in records], target)):
+    sizes = [size_of(r) for r in records]
+    for n, group in enumerate(pack_groups(sizes, target)):
         rel = name_format.format(n)
-        keys = [key(records[i]) for i in group]
-        jobs.append({"path": rel, "abs_path": os.path.join(out_dir, rel), "keys": keys,
-                     "bytes": sum(size_of(records[i]) for i in group),
-                     "locations": [stage.location(k) for k in keys], "stage": stage, "row_group": row_group,
+        jobs.append({"path": rel, "abs_path": os.path.join(out_dir, rel), "bytes": sum(sizes[i] for i in group),
+                     "locations": [stage.location(key(records[i])) for i in group], "stage": stage, "row_group": row_group,
                      "asset_ids": [records[i]["asset_id"] for i in group], "previous": previous.get(rel)})
     return jobs
 
 
-def pack_job(item: tuple[str, dict]) -> dict:
-    """Worker side of one (folder, :func:`_pack_jobs` job)."""
-    job = item[1]
-    return pack_task(job, job["stage"], job["row_group"])
-
-
 def _run_packs(executor, packs: list[tuple[str, list[dict]]], progress: bool) -> dict[str, list[dict]]:
     """Run every stage's pack jobs as one set of tasks, largest first; {folder: file entries in order}."""
-    jobs = sorted(((folder, j) for folder, js in packs for j in js), key=lambda fj: -fj[1]["bytes"])
+    jobs = sorted((j for _, js in packs for j in js), key=lambda j: -j["bytes"])
     done = {}
-    for (folder, job), info in _tasks(executor, pack_job, jobs,
-                                      key=lambda fj: name_hash(fj[1]["path"] + ":" + _members_hash(fj[1]["asset_ids"])),
-                                      desc="pack", progress=progress, unit="file"):
+    for job, info in _tasks(executor, pack_task, jobs, key=lambda j: name_hash(j["path"] + ":" + _members_hash(j["asset_ids"])),
+                            desc="pack", progress=progress, unit="file"):
         if isinstance(info, TaskDied):
             raise RuntimeError(f"packing {job['path']} failed: {info.reason}")
         done[job["path"]] = {**info, "_asset_ids": job["asset_ids"]}

@@ -116,7 +116,7 @@ def test_hard_negatives_are_top_scoring_non_edges(batch):
     model = TVoxelVAE(cfg)
     verts = SparseTensor(batch["vertex_voxels_1"], torch.randn(len(batch["vertex_voxels_1"]), 32), 32, 2)
     feats = model.connection.features(verts, model.context(model.encode_latents(batch)))
-    pairs, labels = model._with_hard_negatives(feats, verts, batch["pairs"], batch["pair_labels"], batch["edges"], 7,
+    pairs, labels = model._with_hard_negatives(feats, verts, batch["pairs"], batch["edges"], 7,
                                                batch["asset_id"])
     n = len(verts)
     keys = pairs[:, 0] * n + pairs[:, 1]
@@ -135,11 +135,11 @@ def test_hard_negatives_are_top_scoring_non_edges(batch):
         assert best <= set(keys.tolist())
     small = dataclasses.replace(cfg, hard_pool=2)  # a random pool, seeded by (step, asset)
     model.cfg = small
-    a = model._with_hard_negatives(feats, verts, batch["pairs"], batch["pair_labels"], batch["edges"], 7,
+    a = model._with_hard_negatives(feats, verts, batch["pairs"], batch["edges"], 7,
                                    batch["asset_id"])
-    b = model._with_hard_negatives(feats, verts, batch["pairs"], batch["pair_labels"], batch["edges"], 7,
+    b = model._with_hard_negatives(feats, verts, batch["pairs"], batch["edges"], 7,
                                    batch["asset_id"])
-    c = model._with_hard_negatives(feats, verts, batch["pairs"], batch["pair_labels"], batch["edges"], 8,
+    c = model._with_hard_negatives(feats, verts, batch["pairs"], batch["edges"], 8,
                                    batch["asset_id"])
     assert torch.equal(a[0], b[0]) and not torch.equal(a[0], c[0])
     assert len(a[0]) < len(pairs)
