@@ -159,6 +159,8 @@ def timeline(config: RunConfig, workers: int = 2) -> None:
     first, last = spans[0][0] - t0, max(b for _, b, *_ in spans) - t0
     print(f"{workers} workers, {sum(summary.counts.values())} assets: wall {wall:.2f} s; tasks ran from "
           f"{first:.2f} s to {last:.2f} s; driver alone before {first:.2f} s, after {wall - last:.2f} s")
+    share = sum(sum(k.values()) for k in busy.values()) / (len(busy) * wall)
+    print(f"  workers busy {share:.0%} of the wall time on average")
     for w, kinds in sorted(busy.items()):
         total = sum(kinds.values())
         print(f"  worker {w}: busy {total:.2f} s ({', '.join(f'{k} {v:.2f}' for k, v in sorted(kinds.items()))}), "
