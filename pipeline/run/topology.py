@@ -49,6 +49,9 @@ def _manifold_measures(vertices: np.ndarray, faces: np.ndarray) -> dict:
         vert_properties=np.ascontiguousarray(vertices, dtype=np.float32),
         tri_verts=np.ascontiguousarray(faces, dtype=np.uint32),
     )
-    solid = manifold3d.Manifold(mesh)
+    try:
+        solid = manifold3d.Manifold(mesh)
+    except getattr(manifold3d, "ManifoldError", ()):  # manifold3d >= 4 raises where 3.x returned a status
+        return {"is_manifold": False, "manifold_genus": None}
     ok = solid.status() == manifold3d.Error.NoError
     return {"is_manifold": bool(ok), "manifold_genus": int(solid.genus()) if ok else None}
