@@ -46,7 +46,7 @@ def validate_options(args) -> None:
     _check(math.isfinite(args.max_memory_gb) and args.max_memory_gb > 0, "--max-memory-gb", "a finite number > 0", args.max_memory_gb)
     _check(args.max_failed >= -1, "--max-failed", ">= -1 (-1: never fail the run)", args.max_failed)
     _check(args.workers is None or args.workers >= 0, "--workers", ">= 0 (0 runs in this process)", args.workers)
-    _check(args.shard_bytes > 0, "--shard-bytes", "> 0", args.shard_bytes)
+    _check(getattr(args, "shard_bytes", 1) > 0, "--shard-bytes", "> 0", getattr(args, "shard_bytes", None))
     if getattr(args, "points", None) is None:
         return
     _check(args.points > 0, "--points", "> 0", args.points)
@@ -66,16 +66,18 @@ def normalize_config(args):
                            isolate=not args.no_isolate)
 
 
-def _add_run_options(p: argparse.ArgumentParser, default_workers: int | None) -> None:
+def _add_run_options(p: argparse.ArgumentParser, default_workers: int | None, run_folder: bool = True) -> None:
     g = p.add_argument_group("execution")
     wdefault = "one per core (a Dask LocalCluster)" if default_workers is None else "0: in this process"
     g.add_argument("--workers", type=int, default=default_workers,
                    help=f"Dask worker processes on a LocalCluster; 0 runs in this process (default: {wdefault})")
     g.add_argument("--scheduler", metavar="tcp://HOST:PORT", default=None,
                    help="run on an existing cluster started with `dask scheduler` / `dask worker` (output folder must be shared)")
+    g.add_argument("--quiet", action="store_true", help="no progress bar")
+    if not run_folder:  # a stage without a resumable run folder (lato lod)
+        return
     g.add_argument("--retry-failed", action="store_true", help="process assets that failed in an earlier run again")
     g.add_argument("--shard-bytes", type=int, default=256 << 20, help="target bytes per output file (default 256 MiB)")
-    g.add_argument("--quiet", action="store_true", help="no progress bar")
     g.add_argument("--force", action="store_true",
                    help="use --out even when it holds files a lato run did not write (never deleted) or the output of another stage")
 
@@ -120,6 +122,33 @@ def cmd_shards(args) -> int:
                           edge_fraction=args.edge_fraction, edge_voxels=args.edge_voxels,
                           samples=not args.no_samples)
     return _run(args, sample)
+
+
+def cmd_lod(args) -> int:
+    from pipeline.io.inputs import InputError
+    from pipeline.run.executors import make_executor
+    from pipeline.run.lod import LodConfig, run_lod, summary_text
+    from pipeline.run.normalize import preload
+
+    validate_options(args)
+    ratios = _values(args.ratios, "--ratios")
+    _check(bool(ratios) and all(0 < r < 1 for r in ratios), "--ratios", "a comma-separated list of ratios in (0, 1)", args.ratios)
+    _check(args.min_lod_faces >= 1, "--min-lod-faces", ">= 1", args.min_lod_faces)
+    try:
+        config = LodConfig(ratios=tuple(ratios), min_faces=args.min_lod_faces, normalize=normalize_config(args))
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    missing = [i for i in args.inputs if not os.path.exists(i)]
+    if missing:
+        raise InputError(f"input {missing[0]!r} does not exist (expected a mesh file, a folder or a manifest)")
+    executor = make_executor(args.workers, args.scheduler, worker_setup=preload)
+    try:
+        records = run_lod(args.inputs, args.out, config, executor, progress=not args.quiet)
+    finally:
+        executor.close()
+    print(summary_text(records, args.out))
+    failed = sum(r["status"] == AssetStatus.FAILED for r in records if r["ratio"] == 1.0)
+    return _exit_code(failed, args.max_failed)
 
 
 def cmd_verify(args) -> int:
@@ -400,6 +429,21 @@ def build_parser() -> argparse.ArgumentParser:
     _add_fidelity_filters(p)
     _add_run_options(p, default_workers=None)
     p.set_defaults(func=cmd_shards)
+
+    p = sub.add_parser("lod", help="decimated variants of every asset (quadric edge collapse) and a manifest for `lato shards`",
+                       description="Normalize every asset and decimate it to each --ratios share of its faces; write "
+                                   "DIR/meshes/<asset id>-lod<percent>.ply, DIR/lod.jsonl (one record per asset and level) "
+                                   "and DIR/manifest.jsonl (the originals and their variants: the input of `lato shards`). "
+                                   "The same shape at several vertex counts is what teaches the latent flow its "
+                                   "vertex-count condition.")
+    p.add_argument("inputs", nargs="+", metavar="INPUT", help="mesh files, folders (recursive) or manifests")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    p.add_argument("--ratios", default="0.5,0.25", metavar="LIST",
+                   help="face-count ratios of the variants, comma-separated, each in (0, 1) (default 0.5,0.25)")
+    p.add_argument("--min-lod-faces", type=int, default=64, help="no variant below this many faces (default 64)")
+    _add_normalize_options(p)
+    _add_run_options(p, default_workers=0, run_folder=False)
+    p.set_defaults(func=cmd_lod)
 
     p = sub.add_parser("verify", help="check every file against the manifest",
                        description="Check every shard and mesh file against DIR/manifest.json (sha256, rows, row groups, schema); exit 1 naming any bad file.")

@@ -1,0 +1,159 @@
+"""The LOD stage (``lato lod``): every input asset -> itself plus decimated variants, as an input
+manifest for ``lato shards``.
+
+Per input asset (one task, on the run's executor): normalize it (the same stage and guards as a
+``lato shards`` run), then for each ratio ``r`` decimate the clean mesh to ``round(r * faces)`` faces
+(``pipeline.geometry.lod``, under the per-asset guard) and write ``DIR/meshes/<uid>.ply`` (binary,
+in the normalized units). The driver writes
+
+* ``DIR/manifest.jsonl``: the input manifest for ``lato shards`` — each ok original as it was (its
+  file, its uid when it had one, so its asset id is the one a plain run gives it), then its variants
+  with ``uid = <asset id>-lod<percent>``, the original's licence and source (a decimation is an
+  adaptation: CC-BY attribution carries over) and a name that says what was done;
+* ``DIR/lod.jsonl``: one record per input and level (``asset_id``, ``variant_of``, ``ratio``,
+  ``target_faces``, ``faces``, ``vertices``, ``status`` ok / skipped / failed, ``reason``, ``path``).
+
+A variant is skipped, with the reason, when its target is below ``min_faces`` or when the
+decimation stops above ``max_overshoot`` times the target (a mesh with nothing left to collapse
+without tearing a boundary). A bad input fails alone, as in every stage.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import uuid
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pipeline.errors import AssetError, AssetStatus
+from pipeline.geometry.lod import decimate
+from pipeline.io.inputs import AssetRef, expand_inputs
+from pipeline.run.guard import run_guarded
+from pipeline.run.normalize import NormalizeConfig, normalize_asset
+
+__all__ = ["LodConfig", "lod_asset", "run_lod", "variant_uid"]
+
+SKIPPED = "skipped"
+
+
+@dataclass(frozen=True)
+class LodConfig:
+    ratios: tuple[float, ...] = (0.5, 0.25)  # face-count ratios of the variants, each in (0, 1)
+    min_faces: int = 64  # no variant below this many faces
+    max_overshoot: float = 1.25  # a variant that stopped above this times its target is skipped
+    normalize: NormalizeConfig = field(default_factory=NormalizeConfig)
+
+    def __post_init__(self):
+        if not self.ratios or any(not 0 < r < 1 for r in self.ratios):
+            raise ValueError(f"every LOD ratio must be in (0, 1) (got {list(self.ratios)})")
+        if len({variant_percent(r) for r in self.ratios}) != len(self.ratios):
+            raise ValueError(f"LOD ratios must differ in whole percent (got {list(self.ratios)})")
+        if self.min_faces < 1:
+            raise ValueError(f"min_faces must be >= 1 (got {self.min_faces})")
+
+
+def variant_percent(ratio: float) -> int:
+    return int(round(ratio * 100))
+
+
+def variant_uid(asset_id: str, ratio: float) -> str:
+    return f"{asset_id}-lod{variant_percent(ratio):02d}"
+
+
+def _decimate_work(vertices: np.ndarray, faces: np.ndarray, target: int) -> tuple[np.ndarray, np.ndarray]:
+    return decimate(vertices, faces, target)
+
+
+def _write_ply(path: str, vertices: np.ndarray, faces: np.ndarray) -> None:
+    import trimesh
+
+    data = trimesh.Trimesh(vertices=vertices, faces=faces, process=False).export(file_type="ply", encoding="binary")
+    tmp = f"{path}.tmp-{uuid.uuid4().hex[:8]}"
+    with open(tmp, "wb") as fh:
+        fh.write(data)
+    os.replace(tmp, path)
+
+
+def lod_asset(ref: AssetRef, config: LodConfig, out_dir: str) -> list[dict]:
+    """The input's records: its own (ratio 1.0) first, then one per ratio. Never raises for a bad asset."""
+    record, mesh = normalize_asset(ref, config.normalize)
+    base = {"asset_id": record["asset_id"], "variant_of": record["asset_id"], "ratio": 1.0,
+            "input_index": ref.input_index, "status": record["status"], "reason": record.get("reason", ""),
+            "faces": record.get("n_faces"), "vertices": record.get("n_vertices"), "target_faces": None,
+            "path": ref.path, "license": ref.license, "source": ref.source, "name": ref.name, "uid": ref.uid}
+    out = [base]
+    if mesh is None:
+        return out
+    n_faces = len(mesh.faces)
+    for ratio in config.ratios:
+        uid = variant_uid(record["asset_id"], ratio)
+        target = int(round(ratio * n_faces))
+        rec = dict(base, asset_id=uid, ratio=ratio, target_faces=target, faces=None, vertices=None, uid=uid,
+                   path=os.path.join(out_dir, "meshes", f"{uid}.ply"), reason="",
+                   name=f"{ref.name or os.path.basename(ref.path)} (decimated to {variant_percent(ratio)}% of its faces)")
+        out.append(rec)
+        if target < config.min_faces:
+            rec.update(status=SKIPPED, path="",
+                       reason=f"target {target} faces < {config.min_faces} (--min-lod-faces)")
+            continue
+        try:
+            v, f = run_guarded(_decimate_work, mesh.vertices, mesh.faces, target, limits=config.normalize.limits())
+        except AssetError as err:
+            rec.update(status=AssetStatus.FAILED, reason=str(err), path="")
+            continue
+        rec.update(faces=len(f), vertices=len(v))
+        if len(f) > config.max_overshoot * target:
+            rec.update(status=SKIPPED, path="",
+                       reason=f"decimation stopped at {len(f)} faces for a target of {target} (nothing left to collapse)")
+            continue
+        _write_ply(rec["path"], v, f)
+        rec["status"] = AssetStatus.OK
+    return out
+
+
+def _manifest_row(rec: dict, out_dir: str) -> dict:
+    row = {"path": os.path.relpath(os.path.abspath(rec["path"]), os.path.abspath(out_dir))}
+    for key in ("uid", "license", "source", "name"):
+        if rec.get(key):
+            row[key] = rec[key]
+    return row
+
+
+def _write_jsonl(path: str, rows: list[dict]) -> None:
+    tmp = f"{path}.tmp-{uuid.uuid4().hex[:8]}"
+    with open(tmp, "w") as fh:
+        for row in rows:
+            fh.write(json.dumps(row, sort_keys=True) + "\n")
+    os.replace(tmp, path)
+
+
+def run_lod(inputs: list[str], out_dir: str, config: LodConfig, executor, progress: bool = True) -> list[dict]:
+    """Run the stage over ``inputs``; write ``DIR/manifest.jsonl`` and ``DIR/lod.jsonl``; return the records."""
+    from tqdm import tqdm
+
+    refs = expand_inputs(inputs)
+    os.makedirs(os.path.join(out_dir, "meshes"), exist_ok=True)
+    records: list[dict] = []
+    bar = tqdm(total=len(refs), unit="asset", disable=not progress, desc="lod")
+    for _, recs in executor.map_unordered(lod_asset, refs, config, out_dir, key=lambda r: f"lod-{r.input_index}"):
+        records.extend(recs)
+        bar.update(1)
+    bar.close()
+    records.sort(key=lambda r: (r["input_index"], -r["ratio"]))
+    ok = [r for r in records if r["status"] == AssetStatus.OK]
+    _write_jsonl(os.path.join(out_dir, "manifest.jsonl"), [_manifest_row(r, out_dir) for r in ok])
+    public = ("asset_id", "variant_of", "ratio", "target_faces", "faces", "vertices", "status", "reason", "path")
+    _write_jsonl(os.path.join(out_dir, "lod.jsonl"), [{k: r[k] for k in public} for r in records])
+    return records
+
+
+def summary_text(records: list[dict], out_dir: str) -> str:
+    inputs = [r for r in records if r["ratio"] == 1.0]
+    variants = [r for r in records if r["ratio"] != 1.0]
+    count = lambda rs, s: sum(r["status"] == s for r in rs)  # noqa: E731
+    return (f"lod: {len(inputs)} inputs ({count(inputs, AssetStatus.OK)} ok, {count(inputs, AssetStatus.FAILED)} failed, "
+            f"{len(inputs) - count(inputs, AssetStatus.OK) - count(inputs, AssetStatus.FAILED)} filtered); "
+            f"{count(variants, AssetStatus.OK)} variants written, {count(variants, SKIPPED)} skipped, "
+            f"{count(variants, AssetStatus.FAILED)} failed; shards input: {os.path.join(out_dir, 'manifest.jsonl')}")

@@ -1,0 +1,129 @@
+"""``lato lod``: decimated variants of real assets, and the manifest that feeds ``lato shards``."""
+
+import json
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from conftest import SAMPLE_CORPUS, write_obj
+from pipeline.cli import main
+from pipeline.eval.metrics import mesh_distance_metrics
+from pipeline.geometry.lod import decimate
+from pipeline.geometry.mesh import edge_face_counts
+from pipeline.io.inputs import expand_inputs
+from pipeline.run.lod import LodConfig, variant_uid
+from pipeline.run.normalize import NormalizeConfig, normalize_asset, preload
+
+preload()
+
+FOX = SAMPLE_CORPUS / "glb/bevy_Fox.glb"
+CHAIR = SAMPLE_CORPUS / "obj/trimesh_chair_model24765.obj"
+
+
+def clean(path):
+    (ref,) = expand_inputs([str(path)])
+    record, mesh = normalize_asset(ref, NormalizeConfig())
+    assert record["status"] == "ok", record["reason"]
+    return mesh
+
+
+def test_decimate_a_real_mesh_keeps_its_shape():
+    mesh = clean(CHAIR)
+    target = len(mesh.faces) // 4
+    v, f = decimate(mesh.vertices, mesh.faces, target)
+    assert 0.8 * target <= len(f) <= 1.25 * target
+    assert len(v) < 0.5 * len(mesh.vertices)
+    assert f.min() >= 0 and f.max() < len(v) and np.isfinite(v).all()
+    d = mesh_distance_metrics(v, f, mesh.vertices, mesh.faces, n_points=20_000)
+    assert d["cd_l1"] < 0.01  # a quarter of the faces, the same chair (normalized units)
+
+
+def test_decimate_keeps_an_open_boundary_in_place():
+    # a 20 x 20 open grid sheet: its boundary must stay on the square's border
+    n = 21
+    xs, ys = np.meshgrid(np.linspace(-0.5, 0.5, n), np.linspace(-0.5, 0.5, n), indexing="ij")
+    v = np.stack([xs.ravel(), ys.ravel(), 0.05 * np.sin(3 * xs.ravel())], 1)
+    idx = np.arange(n * n).reshape(n, n)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()
+    f = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+    dv, df = decimate(v, f, len(f) // 4)
+    assert len(df) < len(f) // 2
+    edges, counts = edge_face_counts(df, len(dv))
+    boundary = np.unique(edges[counts == 1])
+    assert len(boundary) > 0
+    on_border = np.isclose(np.abs(dv[boundary, :2]).max(1), 0.5, atol=1e-6)
+    assert on_border.all()  # no boundary vertex moved inside the sheet
+    assert np.isclose(dv[:, 0].min(), -0.5) and np.isclose(dv[:, 0].max(), 0.5)
+
+
+def test_decimate_refuses_a_target_that_is_not_a_reduction():
+    mesh = clean(FOX)
+    with pytest.raises(ValueError, match="target_faces"):
+        decimate(mesh.vertices, mesh.faces, len(mesh.faces))
+
+
+def test_lod_config_refuses_bad_ratios():
+    for ratios in ((), (1.0,), (0.0,), (0.5, 0.501)):
+        with pytest.raises(ValueError):
+            LodConfig(ratios=ratios)
+
+
+def test_lod_command_writes_variants_and_a_shards_manifest(tmp_path, capsys):
+    box = tmp_path / "box.obj"
+    v = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], float)
+    f = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+                  [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])
+    write_obj(box, v, f)
+    broken = tmp_path / "broken.obj"
+    broken.write_text("v 0 0 0\n")
+    manifest = tmp_path / "in.jsonl"
+    rows = [{"path": str(CHAIR), "license": "MIT", "source": "test:chair"},
+            {"path": str(box), "license": "CC0", "source": "test:box"},
+            {"path": str(broken)}]
+    manifest.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    out = tmp_path / "lod"
+    rc = main(["lod", str(manifest), "--out", str(out), "--ratios", "0.5,0.25", "--quiet"])
+    assert rc == 3  # the broken input failed (default --max-failed 0); everything else was written
+    assert "1 failed" in capsys.readouterr().out
+
+    records = [json.loads(x) for x in (out / "lod.jsonl").read_text().splitlines()]
+    by_id = {r["asset_id"]: r for r in records}
+    chair_id = next(r["asset_id"] for r in records if r["ratio"] == 1.0 and r["path"] == str(CHAIR))
+    full = by_id[chair_id]
+    for ratio in (0.5, 0.25):
+        rec = by_id[variant_uid(chair_id, ratio)]
+        assert rec["status"] == "ok" and rec["variant_of"] == chair_id
+        assert rec["target_faces"] == round(ratio * full["faces"])
+        assert rec["faces"] <= 1.25 * rec["target_faces"] and rec["vertices"] < full["vertices"]
+    box_variants = [r for r in records if r["variant_of"] != chair_id and r["ratio"] < 1 and r["status"] != "failed"]
+    assert box_variants and all(r["status"] == "skipped" and "--min-lod-faces" in r["reason"] for r in box_variants)
+    assert sum(r["status"] == "failed" for r in records) == 1
+
+    # the manifest: the originals as they were (same asset id as a plain run), then the variants
+    refs = expand_inputs([str(out / "manifest.jsonl")])
+    assert [r.asset_id for r in refs] == ["", variant_uid(chair_id, 0.5), variant_uid(chair_id, 0.25), ""]
+    assert all(r.error == "" for r in refs)
+    assert refs[0].path == str(CHAIR.resolve()) or refs[0].path.endswith("trimesh_chair_model24765.obj")
+    assert refs[1].license == "MIT" and refs[1].source == "test:chair" and "decimated to 50%" in refs[1].name
+    record, mesh = normalize_asset(refs[0], NormalizeConfig())
+    assert record["asset_id"] == chair_id
+    record, mesh = normalize_asset(refs[2], NormalizeConfig())
+    assert record["status"] == "ok" and record["asset_id"] == variant_uid(chair_id, 0.25)
+    assert record["n_faces"] == by_id[variant_uid(chair_id, 0.25)]["faces"]
+
+    # a shards run on it keeps every variant (decimation is not a near-duplicate) with its own vertex count
+    shards = tmp_path / "shards"
+    assert main(["shards", str(out / "manifest.jsonl"), "--out", str(shards), "--points", "4096",
+                 "--workers", "0", "--quiet"]) == 0
+    table = pq.read_table(shards / "assets.parquet", columns=["asset_id", "status", "n_vertices"]).to_pylist()
+    status = {r["asset_id"]: r["status"] for r in table}
+    assert status[chair_id] == status[variant_uid(chair_id, 0.5)] == status[variant_uid(chair_id, 0.25)] == "ok"
+    counts = {r["asset_id"]: r["n_vertices"] for r in table}
+    assert counts[chair_id] > counts[variant_uid(chair_id, 0.5)] > counts[variant_uid(chair_id, 0.25)]
+
+
+def test_lod_command_refuses_a_bad_ratio_before_any_work(tmp_path, capsys):
+    assert main(["lod", str(FOX), "--out", str(tmp_path / "o"), "--ratios", "0.5,1.5"]) == 2
+    assert "--ratios" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
