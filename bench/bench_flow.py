@@ -3,12 +3,17 @@
     .venv/bin/python bench/bench_flow.py --vae out/vae-compact --structure out/flow-structure \
         --latent out/flow-latent --manifest out/vae-data8/manifest.json --plot docs/flow-loss.png
 
-Prints three markdown tables:
+Prints markdown tables:
+0. the structure flow's samples against the training occupancies;
 1. requested vertex count vs the median generated count over seeds (valid meshes only; every
    generated mesh is checked: faces > 0, indices in range, no degenerate face);
 2. seconds per generated mesh against its face count (the paper's App. B table is the comparison);
 3. geometry-conditioned remeshing (`lato remesh` on each manifest asset, requested = its vertex count)
-   next to the VAE's reconstruction of the same asset: Chamfer L1 / L2 to the asset's clean mesh.
+   next to the VAE's reconstruction of the same asset: Chamfer L1 / L2 to the asset's clean mesh;
+4. (``--sections control``) vertex-count control at a fixed structure: each original asset remeshed
+   at ``--factors`` times its own vertex count, median generated count over seeds.
+The structure, remesh and control tables take the manifest's original assets, not the decimated
+variants of a ``lato lod`` run (``pipeline.run.lod.is_variant``).
 With --plot, also writes the two flows' training-loss curves (matplotlib PNG).
 """
 
@@ -30,6 +35,7 @@ from lato_model.flow.generate import decode_mesh, generate_one, load_models, rem
 from lato_model.flow.sampler import SamplerConfig  # noqa: E402
 from lato_model.flow.meshfile import mesh_summary  # noqa: E402
 from pipeline.eval.metrics import mesh_distance_metrics  # noqa: E402
+from pipeline.run.lod import is_variant  # noqa: E402
 
 
 def structure_fidelity(models, manifest: str, seeds: list[int], sampler: SamplerConfig) -> None:
@@ -39,7 +45,7 @@ def structure_fidelity(models, manifest: str, seeds: list[int], sampler: Sampler
     from lato_model.train.flow import read_structures
 
     cfg = models.vae.cfg
-    assets = read_structures(manifest, cfg.base_resolution, levels=cfg.levels)
+    assets = [a for a in read_structures(manifest, cfg.base_resolution, levels=cfg.levels) if not is_variant(a.asset_id)]
     r = cfg.base_resolution
     keys = [set((a.voxels @ np.array([r * r, r, 1])).tolist()) for a in assets]
     print("| asset | vertices (c_v) | active voxels | sampled voxels (median) | IoU with it (median) | "
@@ -107,6 +113,8 @@ def remesh_vs_vae(models, manifest: str, sampler: SamplerConfig, seed: int) -> N
     print("|---|---:|---:|---:|---:|---:|---:|---:|")
     sums = {"r1": [], "r2": [], "v1": [], "v2": []}
     for batch in make_loader(manifest, vae.cfg, shuffle=False, batch_size=1, drop_last=False):
+        if is_variant(batch["asset_id"][0]):
+            continue
         gv, gf = batch["vertices"][0], batch["faces"][0]
         target = int(batch["n_vertices"][0])
         rv, rf, rec = remesh(models, gv, gf, target, seed, sampler)
@@ -124,6 +132,35 @@ def remesh_vs_vae(models, manifest: str, sampler: SamplerConfig, seed: int) -> N
     mean = {k: (f"{np.mean(v):.4f}" if k.endswith("1") else f"{np.mean(v):.5f}") if v else "–"
             for k, v in sums.items()}
     print(f"| **mean** | | | {mean['r1']} | {mean['r2']} | | {mean['v1']} | {mean['v2']} |")
+
+
+def remesh_control(models, manifest: str, factors: list[float], sampler: SamplerConfig, seeds: list[int]) -> None:
+    """Vertex-count control at a fixed structure: each original asset of the manifest (not its LOD
+    variants) remeshed at ``factor x`` its own vertex count; median generated vertices over seeds."""
+    from lato_model.train.vae import make_loader
+
+    print("| asset | vertices (c_v of the asset) | " + " | ".join(f"×{f:g}" for f in factors) + " | rises |")
+    print("|---|---:|" + "---:|" * len(factors) + "---|")
+    rising = 0
+    n_assets = 0
+    for batch in make_loader(manifest, models.vae.cfg, shuffle=False, batch_size=1, drop_last=False):
+        if is_variant(batch["asset_id"][0]):
+            continue
+        gv, gf = batch["vertices"][0], batch["faces"][0]
+        n = int(batch["n_vertices"][0])
+        medians = []
+        for factor in factors:
+            counts = []
+            for s in seeds:
+                rv, rf, _ = remesh(models, gv, gf, max(int(round(factor * n)), 1), s, sampler)
+                counts.append(mesh_summary(rv, rf)["vertices"] if len(rf) else 0)
+            medians.append(statistics.median(counts))
+        up = all(b > a for a, b in zip(medians, medians[1:]))
+        rising += up
+        n_assets += 1
+        print(f"| {batch['asset_id'][0][:8]} | {n:,} | " + " | ".join(f"{m:,.0f}" for m in medians)
+              + f" | {'yes' if up else 'no'} |", flush=True)
+    print(f"\n{rising} of {n_assets} assets: median generated count strictly rising with the requested count")
 
 
 def plot_losses(runs: dict[str, str], path: str) -> None:
@@ -166,8 +203,10 @@ def main() -> int:
     ap.add_argument("--shift", type=float, default=3.0)
     ap.add_argument("--guidance", type=float, default=3.0)
     ap.add_argument("--plot", default=None, help="write the loss curves of both runs to this PNG")
+    ap.add_argument("--factors", default="0.25,0.5,1,1.5",
+                    help="control section: requested = factor x each asset's own vertex count (comma separated)")
     ap.add_argument("--sections", default="structure,generate,remesh",
-                    help="which tables to print (comma separated: structure, generate, remesh)")
+                    help="which tables to print (comma separated: structure, generate, remesh, control)")
     args = ap.parse_args()
     if args.plot:
         plot_losses({"structure": args.structure, "latent": args.latent}, args.plot)
@@ -177,8 +216,8 @@ def main() -> int:
     requested = [int(x) for x in args.requested.split(",")]
     print(f"torch threads {torch.get_num_threads()}; sampler {sampler}\n")
     sections = set(args.sections.split(","))
-    if sections & {"structure", "remesh"} and not args.manifest:
-        ap.error("the structure and remesh tables need --manifest")
+    if sections & {"structure", "remesh", "control"} and not args.manifest:
+        ap.error("the structure, remesh and control tables need --manifest")
     t0 = time.perf_counter()
     if "structure" in sections:
         structure_fidelity(models, args.manifest, list(range(args.seeds)), sampler)
@@ -191,6 +230,10 @@ def main() -> int:
         print(f"\n({len(rows)} meshes in {time.perf_counter() - t0:.0f} s)\n")
     if "remesh" in sections:
         remesh_vs_vae(models, args.manifest, sampler, seed=0)
+        print()
+    if "control" in sections:
+        remesh_control(models, args.manifest, [float(x) for x in args.factors.split(",")], sampler,
+                       list(range(args.seeds)))
     return 0
 
 

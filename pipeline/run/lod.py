@@ -33,7 +33,7 @@ from pipeline.io.inputs import AssetRef, expand_inputs
 from pipeline.run.guard import run_guarded
 from pipeline.run.normalize import NormalizeConfig, normalize_asset
 
-__all__ = ["LodConfig", "lod_asset", "run_lod", "variant_uid"]
+__all__ = ["LodConfig", "is_variant", "lod_asset", "run_lod", "variant_uid"]
 
 SKIPPED = "skipped"
 
@@ -60,6 +60,12 @@ def variant_percent(ratio: float) -> int:
 
 def variant_uid(asset_id: str, ratio: float) -> str:
     return f"{asset_id}-lod{variant_percent(ratio):02d}"
+
+
+def is_variant(asset_id: str) -> bool:
+    """Whether ``asset_id`` names a variant written by this stage (``<asset id>-lod<percent>``)."""
+    head, sep, tail = asset_id.rpartition("-lod")
+    return bool(sep and head and tail.isdigit())
 
 
 def _decimate_work(vertices: np.ndarray, faces: np.ndarray, target: int) -> tuple[np.ndarray, np.ndarray]:

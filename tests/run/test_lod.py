@@ -127,3 +127,11 @@ def test_lod_command_refuses_a_bad_ratio_before_any_work(tmp_path, capsys):
     assert main(["lod", str(FOX), "--out", str(tmp_path / "o"), "--ratios", "0.5,1.5"]) == 2
     assert "--ratios" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
+
+
+def test_is_variant_names_only_this_stages_uids():
+    from pipeline.run.lod import is_variant
+
+    assert is_variant(variant_uid("d97044e701822bac5a62696459b27d7b", 0.25))
+    assert not is_variant("d97044e701822bac5a62696459b27d7b")
+    assert not is_variant("my-lodge") and not is_variant("-lod50") and not is_variant("x-lod")
