@@ -82,16 +82,22 @@ def _add_run_options(p: argparse.ArgumentParser, default_workers: int | None, ru
                    help="use --out even when it holds files a lato run did not write (never deleted) or the output of another stage")
 
 
-def _run(args, sample) -> int:
+def _check_inputs_exist(inputs: list[str]) -> None:
+    """Refuse a missing input before a cluster is started for nothing."""
     from pipeline.io.inputs import InputError
+
+    missing = [i for i in inputs if not os.path.exists(i)]
+    if missing:
+        raise InputError(f"input {missing[0]!r} does not exist (expected a mesh file, a folder or a manifest)")
+
+
+def _run(args, sample) -> int:
     from pipeline.run.executors import make_executor
     from pipeline.run.normalize import preload
     from pipeline.run.outdir import check_out_dir
     from pipeline.run.runner import RunConfig, run
 
-    missing = [i for i in args.inputs if not os.path.exists(i)]
-    if missing:  # before a cluster is started for nothing
-        raise InputError(f"input {missing[0]!r} does not exist (expected a mesh file, a folder or a manifest)")
+    _check_inputs_exist(args.inputs)
     config = RunConfig(normalize=normalize_config(args), sample=sample, shard_bytes=args.shard_bytes,
                        curation=curation_config(args))
     check_out_dir(args.out, writes_shards=sample is not None, force=args.force)  # before a cluster starts
@@ -125,22 +131,17 @@ def cmd_shards(args) -> int:
 
 
 def cmd_lod(args) -> int:
-    from pipeline.io.inputs import InputError
     from pipeline.run.executors import make_executor
     from pipeline.run.lod import LodConfig, run_lod, summary_text
     from pipeline.run.normalize import preload
 
     validate_options(args)
-    ratios = _values(args.ratios, "--ratios")
-    _check(bool(ratios) and all(0 < r < 1 for r in ratios), "--ratios", "a comma-separated list of ratios in (0, 1)", args.ratios)
-    _check(args.min_lod_faces >= 1, "--min-lod-faces", ">= 1", args.min_lod_faces)
-    try:
-        config = LodConfig(ratios=tuple(ratios), min_faces=args.min_lod_faces, normalize=normalize_config(args))
+    try:  # LodConfig checks --ratios and --min-lod-faces, naming them
+        config = LodConfig(ratios=tuple(_values(args.ratios, "--ratios")), min_faces=args.min_lod_faces,
+                           normalize=normalize_config(args))
     except ValueError as err:
         raise UsageError(str(err)) from None
-    missing = [i for i in args.inputs if not os.path.exists(i)]
-    if missing:
-        raise InputError(f"input {missing[0]!r} does not exist (expected a mesh file, a folder or a manifest)")
+    _check_inputs_exist(args.inputs)
     executor = make_executor(args.workers, args.scheduler, worker_setup=preload)
     try:
         records = run_lod(args.inputs, args.out, config, executor, progress=not args.quiet)

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import uuid
 
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
@@ -33,6 +34,19 @@ SHARD_FILE = SHARDS_DIR + "/shard-{:05d}.parquet"  # the n-th shard file
 DATA_FILE_PATTERN = r"(meshes/meshes|shards/shard)-\d{5}\.parquet"
 TMP_MARK = ".tmp-"  # temporary names: f"{final name}{TMP_MARK}{8 hex digits}", renamed into place when complete
 TMP_PATTERN = r"\.tmp-[0-9a-f]{8}"
+
+
+def write_file_atomic(path: str, data: bytes | str) -> None:
+    """Write ``data`` (text as UTF-8) under a temporary name in the same folder, then rename it into
+    place: a reader sees the old file or the whole new one. The temporary is removed on failure."""
+    tmp = f"{path}{TMP_MARK}{uuid.uuid4().hex[:8]}"
+    try:
+        with open(tmp, "wb") as fh:
+            fh.write(data.encode("utf-8") if isinstance(data, str) else data)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
 
 
 def write_assets(out_dir: str, records: list[dict]) -> str:

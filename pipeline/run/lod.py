@@ -22,12 +22,12 @@ from __future__ import annotations
 
 import json
 import os
-import uuid
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from pipeline.errors import AssetError, AssetStatus
+from pipeline.format.layout import write_file_atomic
 from pipeline.geometry.lod import decimate
 from pipeline.io.inputs import AssetRef, expand_inputs
 from pipeline.run.guard import run_guarded
@@ -47,11 +47,11 @@ class LodConfig:
 
     def __post_init__(self):
         if not self.ratios or any(not 0 < r < 1 for r in self.ratios):
-            raise ValueError(f"every LOD ratio must be in (0, 1) (got {list(self.ratios)})")
+            raise ValueError(f"--ratios must be a comma-separated list of ratios in (0, 1) (got {list(self.ratios)})")
         if len({variant_percent(r) for r in self.ratios}) != len(self.ratios):
-            raise ValueError(f"LOD ratios must differ in whole percent (got {list(self.ratios)})")
+            raise ValueError(f"--ratios must differ in whole percent (got {list(self.ratios)})")
         if self.min_faces < 1:
-            raise ValueError(f"min_faces must be >= 1 (got {self.min_faces})")
+            raise ValueError(f"--min-lod-faces must be >= 1 (got {self.min_faces})")
 
 
 def variant_percent(ratio: float) -> int:
@@ -68,18 +68,11 @@ def is_variant(asset_id: str) -> bool:
     return bool(sep and head and tail.isdigit())
 
 
-def _decimate_work(vertices: np.ndarray, faces: np.ndarray, target: int) -> tuple[np.ndarray, np.ndarray]:
-    return decimate(vertices, faces, target)
-
-
 def _write_ply(path: str, vertices: np.ndarray, faces: np.ndarray) -> None:
     import trimesh
 
-    data = trimesh.Trimesh(vertices=vertices, faces=faces, process=False).export(file_type="ply", encoding="binary")
-    tmp = f"{path}.tmp-{uuid.uuid4().hex[:8]}"
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-    os.replace(tmp, path)
+    write_file_atomic(path, trimesh.Trimesh(vertices=vertices, faces=faces, process=False)
+                      .export(file_type="ply", encoding="binary"))
 
 
 def lod_asset(ref: AssetRef, config: LodConfig, out_dir: str) -> list[dict]:
@@ -105,7 +98,7 @@ def lod_asset(ref: AssetRef, config: LodConfig, out_dir: str) -> list[dict]:
                        reason=f"target {target} faces < {config.min_faces} (--min-lod-faces)")
             continue
         try:
-            v, f = run_guarded(_decimate_work, mesh.vertices, mesh.faces, target, limits=config.normalize.limits())
+            v, f = run_guarded(decimate, mesh.vertices, mesh.faces, target, limits=config.normalize.limits())
         except AssetError as err:
             rec.update(status=AssetStatus.FAILED, reason=str(err), path="")
             continue
@@ -128,11 +121,7 @@ def _manifest_row(rec: dict, out_dir: str) -> dict:
 
 
 def _write_jsonl(path: str, rows: list[dict]) -> None:
-    tmp = f"{path}.tmp-{uuid.uuid4().hex[:8]}"
-    with open(tmp, "w") as fh:
-        for row in rows:
-            fh.write(json.dumps(row, sort_keys=True) + "\n")
-    os.replace(tmp, path)
+    write_file_atomic(path, "".join(json.dumps(row, sort_keys=True) + "\n" for row in rows))
 
 
 def run_lod(inputs: list[str], out_dir: str, config: LodConfig, executor, progress: bool = True) -> list[dict]:

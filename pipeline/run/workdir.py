@@ -23,7 +23,6 @@ import hashlib
 import json
 import os
 import sys
-import uuid
 from functools import lru_cache
 
 import pyarrow as pa
@@ -193,12 +192,4 @@ class StageDir:
 
 def write_json_atomic(path: str, value: dict, indent: int | None = None) -> None:
     """Write JSON (sorted keys, so the bytes are deterministic) under a temporary name, then rename."""
-    tmp = f"{path}{layout.TMP_MARK}{uuid.uuid4().hex[:8]}"
-    try:
-        with open(tmp, "w") as fh:
-            json.dump(value, fh, indent=indent, sort_keys=True)
-            fh.write("\n")
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+    layout.write_file_atomic(path, json.dumps(value, indent=indent, sort_keys=True) + "\n")
