@@ -231,7 +231,8 @@ def cmd_train_flow(args) -> int:
 
     summary = train_flow_from_manifest(args.kind, args.manifest, args.vae, args.out, config=args.config,
                                        steps=args.steps, batch_size=args.batch_size, resume=args.resume,
-                                       show_progress=not args.quiet, device=args.device)
+                                       show_progress=not args.quiet, device=args.device,
+                                       condition=args.condition)
     print(f"{summary['kind']} flow: {summary['steps_run']} steps run ({summary['steps']} in all), "
           f"final loss {summary['final_loss']:.4f}, {summary['sec_per_step']:.2f} s/step; run in {summary['out']}")
     return 0
@@ -283,6 +284,10 @@ def _add_flow_commands(sub) -> None:
                         "structure flow also takes a VAE config name (tiny, compact, paper)")
     p.add_argument("--out", required=True, metavar="RUN2", help="run folder to write")
     p.add_argument("--config", default="compact", help="flow config: tiny, compact, paper or a .json (default compact)")
+    p.add_argument("--condition", choices=("vertices", "none"), default=None,
+                   help="the flow's condition: c_v = log n_vertices, or none (unconditional). Default: the config's "
+                        "(vertices for both). The paper conditions the structure flow on an image, not on c_v: "
+                        "`structure --condition none` is the nearest we can train here")
     p.add_argument("--steps", type=int, default=None, help="optimiser steps in all (default: the config's)")
     p.add_argument("--batch-size", type=int, default=None, help="assets per step (default: the config's)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")

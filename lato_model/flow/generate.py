@@ -90,9 +90,11 @@ def _guided(config: SamplerConfig, cond) -> SamplerConfig:
 @torch.no_grad()
 def sample_structure(run: FlowRun, target_vertices: int | None, seed: int,
                      sampler: SamplerConfig = SamplerConfig(), device: str = "cpu") -> np.ndarray:
-    """(A, 3) int32 active voxels at the base resolution, sampled from the structure flow."""
+    """(A, 3) int32 active voxels at the base resolution, sampled from the structure flow. An
+    unconditional flow (``condition: none``) ignores ``target_vertices``: one seed gives one structure
+    whatever count is asked, and only the latent flow follows the count (the paper's split)."""
     cfg = run.config.model_config()
-    cond = _condition(target_vertices)
+    cond = _condition(target_vertices) if cfg.condition == "vertices" else None
     cond = None if cond is None else cond.to(device)
     gen = torch.Generator().manual_seed(2 * int(seed))
     noise = torch.randn((1, cfg.channels) + (cfg.resolution,) * 3, generator=gen).to(device)

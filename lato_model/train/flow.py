@@ -102,9 +102,10 @@ def available_configs() -> list[str]:
     return sorted(f[:-5] for f in os.listdir(CONFIG_DIR) if f.endswith(".json"))
 
 
-def load_flow_config(name_or_path: str, kind: str, **overrides) -> FlowTrainConfig:
+def load_flow_config(name_or_path: str, kind: str, condition: str | None = None, **overrides) -> FlowTrainConfig:
     """The ``kind`` section of a bundled flow config (``tiny``, ``compact``, ``paper``) or a JSON file,
-    with top-level overrides (``steps=...``; None values are ignored)."""
+    with top-level overrides (``steps=...``; None values are ignored) and ``condition`` (the model's
+    condition, ``vertices`` or ``none``; None keeps the config's)."""
     path = name_or_path if name_or_path.endswith(".json") else os.path.join(CONFIG_DIR, f"{name_or_path}.json")
     if not os.path.isfile(path):
         raise ValueError(f"unknown flow config {name_or_path!r}: choose one of {available_configs()} or give a .json path")
@@ -114,6 +115,8 @@ def load_flow_config(name_or_path: str, kind: str, **overrides) -> FlowTrainConf
         raise ValueError(f"flow config {path} has no {kind!r} section")
     d = dict(doc[kind], kind=kind, name=doc.get("name", os.path.basename(path)[:-5]))
     d.update({k: v for k, v in overrides.items() if v is not None})
+    if condition is not None:
+        d["model"] = dict(d.get("model", {}), condition=condition)
     return FlowTrainConfig.from_dict(d)
 
 
@@ -465,18 +468,21 @@ def read_latents(manifest: str, vae_run: str, device: str = "cpu") -> list[FlowA
 
 def train_flow_from_manifest(kind: str, manifest: str, vae: str, out_dir: str, *, config: str = "compact",
                              steps: int | None = None, batch_size: int | None = None, resume: bool = False,
-                             show_progress: bool = True, device: str = "cpu") -> dict:
+                             show_progress: bool = True, device: str = "cpu", condition: str | None = None) -> dict:
     """``lato train-flow KIND``: read the manifest's assets through the loader at the VAE's base
     resolution (latent: encode them with the frozen VAE), then :func:`train_flow`. Resuming reuses
-    the run's saved config (``steps`` may extend it)."""
+    the run's saved config (``steps`` may extend it; a ``condition`` other than the saved one is refused)."""
     if kind not in KINDS:
         raise ValueError(f"flow kind must be one of {KINDS}, got {kind!r}")
     if resume and os.path.isfile(os.path.join(out_dir, RUN_CONFIG)):
         saved = read_run_config(out_dir)["train"]
+        if condition is not None and condition != saved["model"].get("condition", "vertices"):
+            raise ValueError(f"{out_dir} was trained with condition {saved['model'].get('condition', 'vertices')!r}; "
+                             f"--resume cannot change it to {condition!r}")
         saved.update({k: v for k, v in {"steps": steps, "batch_size": batch_size}.items() if v is not None})
         cfg = FlowTrainConfig.from_dict(saved)
     else:
-        cfg = load_flow_config(config, kind, steps=steps, batch_size=batch_size)
+        cfg = load_flow_config(config, kind, condition, steps=steps, batch_size=batch_size)
     vae_cfg, vae_run = vae_settings(vae)
     if kind == "latent" and vae_run is None:
         raise ValueError(f"the latent flow needs a trained VAE run folder for --vae, got {vae!r}")

@@ -17,7 +17,7 @@ from lato_model.flow.sampler import SamplerConfig
 from lato_model.models.latent_flow import LatentStats
 from lato_model.models.vae import TVoxelVAE
 from lato_model.train.common import save_checkpoint
-from lato_model.train.flow import FlowAsset, FlowRun, build_model, load_flow_config, train_flow
+from lato_model.train.flow import FlowAsset, FlowRun, build_model, load_flow_config, load_flow_run, train_flow
 from pipeline.io.readers import read_obj
 
 R = 16
@@ -66,8 +66,8 @@ def test_obj_and_glb_files_round_trip(tmp_path):
         write_mesh(str(tmp_path / "t.ply"), v, f)
 
 
-def _tiny_run(kind, seed=0):
-    cfg = load_flow_config("tiny", kind)
+def _tiny_run(kind, seed=0, condition=None):
+    cfg = load_flow_config("tiny", kind, condition)
     torch.manual_seed(seed)
     model = build_model(cfg)
     for p in model.parameters():  # an untrained adaLN-Zero model outputs 0: give it a non-trivial velocity
@@ -85,6 +85,15 @@ def test_structure_sampler_shape_and_seed():
     assert np.array_equal(a, b) and not np.array_equal(a, c)
     unconditional = sample_structure(run, None, 0, SamplerConfig(steps=4, guidance=3.0))
     assert unconditional.shape[1] == 3
+
+
+def test_unconditional_structure_ignores_the_requested_count():
+    run = _tiny_run("structure", condition="none")
+    cfg = SamplerConfig(steps=4, guidance=3.0)
+    a, b = sample_structure(run, 30, 0, cfg), sample_structure(run, 3000, 0, cfg)
+    assert np.array_equal(a, b) and np.array_equal(a, sample_structure(run, None, 0, cfg))
+    conditioned = _tiny_run("structure")  # the same draw with c_v: the count changes the structure
+    assert not np.array_equal(sample_structure(conditioned, 30, 0, cfg), sample_structure(conditioned, 3000, 0, cfg))
 
 
 def test_latent_sampler_shape_and_seed():
@@ -200,6 +209,13 @@ def test_train_flow_command_from_a_manifest(tmp_path, run_dir):
                  "--steps", "2", "--out", str(out), "--quiet"]) == 2  # exists: needs --resume
     assert main(["train-flow", "structure", "--manifest", manifest, "--vae", "tiny", "--config", "tiny",
                  "--steps", "3", "--out", str(out), "--quiet", "--resume"]) == 0
+    assert main(["train-flow", "structure", "--manifest", manifest, "--vae", "tiny", "--config", "tiny",
+                 "--steps", "4", "--out", str(out), "--quiet", "--resume", "--condition", "none"]) == 2  # not its own
+    out = tmp_path / "u"
+    assert main(["train-flow", "structure", "--manifest", manifest, "--vae", "tiny", "--config", "tiny",
+                 "--steps", "2", "--out", str(out), "--quiet", "--condition", "none"]) == 0
+    assert json.loads((out / "config.json").read_text())["train"]["model"]["condition"] == "none"
+    assert load_flow_run(str(out), "structure").model.c_embed is None
     vae = _vae_run(tmp_path / "vae")
     out = tmp_path / "l"
     assert main(["train-flow", "latent", "--manifest", manifest, "--vae", vae, "--config", "tiny",
