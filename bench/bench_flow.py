@@ -28,6 +28,7 @@ import time
 
 import numpy as np
 import torch
+from scipy.stats import spearmanr
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -90,6 +91,18 @@ def print_vertex_table(rows: list[dict], requested: list[int]) -> None:
                   f"{statistics.median([r['faces'] for r in ok]):,.0f} |")
         else:
             print(f"| {n:,} | – | – | 0 / {len(rs)} | – |")
+    medians = [statistics.median(vs) for n in requested
+               if (vs := [r["vertices"] for r in rows if r["target_vertices"] == n and r["valid"]])]
+    ups = sum(b > a for a, b in zip(medians, medians[1:]))
+    ok = [r for r in rows if r["valid"]]
+    rho = spearmanr([r["target_vertices"] for r in ok], [r["vertices"] for r in ok]).statistic if len(ok) > 2 else float("nan")
+    seeds = sorted({r["seed"] for r in ok})
+    per_seed = [[r["vertices"] for n in requested for r in ok if r["seed"] == s and r["target_vertices"] == n]
+                for s in seeds]
+    monotone = sum(len(c) == len(requested) and all(b >= a for a, b in zip(c, c[1:])) for c in per_seed)
+    print(f"\nmedian rises at {ups} of {max(len(medians) - 1, 0)} steps of the requested count; Spearman rho "
+          f"(requested, generated) over {len(ok)} valid meshes {rho:.3f}; {monotone} of {len(seeds)} seeds never "
+          f"fall as the request grows")
 
 
 def print_time_table(rows: list[dict]) -> None:
