@@ -436,8 +436,10 @@ def build_parser() -> argparse.ArgumentParser:
     _add_run_options(p, default_workers=None)
     p.set_defaults(func=cmd_shards)
 
-    p = sub.add_parser("lod", help="decimated variants of every asset (quadric edge collapse) and a manifest for `lato shards`",
-                       description="Normalize every asset and decimate it to each --ratios share of its faces; write "
+    p = sub.add_parser("lod", help="variants of every asset at other face counts (quadric edge collapse, edge splits) and a "
+                                   "manifest for `lato shards`",
+                       description="Normalize every asset and bring it to each --ratios share of its faces: below 1 by "
+                                   "quadric edge collapse, above 1 (up to 4) by splitting its longest edges; write "
                                    "DIR/meshes/<asset id>-lod<percent>.ply, DIR/lod.jsonl (one record per asset and level) "
                                    "and DIR/manifest.jsonl (the originals and their variants: the input of `lato shards`). "
                                    "The same shape at several vertex counts is what teaches the latent flow its "
@@ -445,7 +447,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("inputs", nargs="+", metavar="INPUT", help="mesh files, folders (recursive) or manifests")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
     p.add_argument("--ratios", default="0.5,0.25", metavar="LIST",
-                   help="face-count ratios of the variants, comma-separated, each in (0, 1) (default 0.5,0.25)")
+                   help="face-count ratios of the variants, comma-separated, each in (0, 1) (decimate) or (1, 4] "
+                        "(split the longest edges) (default 0.5,0.25)")
     p.add_argument("--min-lod-faces", type=int, default=64, help="no variant below this many faces (default 64)")
     _add_normalize_options(p)
     _add_run_options(p, default_workers=0, run_folder=False)

@@ -1,9 +1,10 @@
-"""The LOD stage (``lato lod``): every input asset -> itself plus decimated variants, as an input
-manifest for ``lato shards``.
+"""The LOD stage (``lato lod``): every input asset -> itself plus decimated (and densified) variants,
+as an input manifest for ``lato shards``.
 
 Per input asset (one task, on the run's executor): normalize it (the same stage and guards as a
-``lato shards`` run), then for each ratio ``r`` decimate the clean mesh to ``round(r * faces)`` faces
-(``pipeline.geometry.lod``, under the per-asset guard) and write ``DIR/meshes/<uid>.ply`` (binary,
+``lato shards`` run), then for each ratio ``r`` bring the clean mesh to ``round(r * faces)`` faces
+(``pipeline.geometry.lod``, under the per-asset guard): ``r < 1`` decimates, ``1 < r <= 4`` splits
+the longest edges (the same surface, more vertices) and write ``DIR/meshes/<uid>.ply`` (binary,
 in the normalized units). The driver writes
 
 * ``DIR/manifest.jsonl``: the input manifest for ``lato shards`` — each ok original as it was (its
@@ -28,7 +29,7 @@ import numpy as np
 
 from pipeline.errors import AssetError, AssetStatus
 from pipeline.format.layout import write_file_atomic
-from pipeline.geometry.lod import decimate
+from pipeline.geometry.lod import decimate, densify
 from pipeline.io.inputs import AssetRef, expand_inputs
 from pipeline.run.guard import run_guarded
 from pipeline.run.normalize import NormalizeConfig, normalize_asset
@@ -36,18 +37,20 @@ from pipeline.run.normalize import NormalizeConfig, normalize_asset
 __all__ = ["LodConfig", "is_variant", "lod_asset", "run_lod", "variant_uid"]
 
 SKIPPED = "skipped"
+MAX_DENSIFY = 4.0  # one pass of edge splits at most quadruples the faces
 
 
 @dataclass(frozen=True)
 class LodConfig:
-    ratios: tuple[float, ...] = (0.5, 0.25)  # face-count ratios of the variants, each in (0, 1)
+    ratios: tuple[float, ...] = (0.5, 0.25)  # face-count ratios of the variants, each in (0, 1) or (1, 4]
     min_faces: int = 64  # no variant below this many faces
     max_overshoot: float = 1.25  # a variant that stopped above this times its target is skipped
     normalize: NormalizeConfig = field(default_factory=NormalizeConfig)
 
     def __post_init__(self):
-        if not self.ratios or any(not 0 < r < 1 for r in self.ratios):
-            raise ValueError(f"--ratios must be a comma-separated list of ratios in (0, 1) (got {list(self.ratios)})")
+        if not self.ratios or any(not (0 < r < 1 or 1 < r <= MAX_DENSIFY) for r in self.ratios):
+            raise ValueError(f"--ratios must be a comma-separated list of ratios in (0, 1) (decimate) or "
+                             f"(1, {MAX_DENSIFY:g}] (split edges) (got {list(self.ratios)})")
         if len({variant_percent(r) for r in self.ratios}) != len(self.ratios):
             raise ValueError(f"--ratios must differ in whole percent (got {list(self.ratios)})")
         if self.min_faces < 1:
@@ -91,19 +94,21 @@ def lod_asset(ref: AssetRef, config: LodConfig, out_dir: str) -> list[dict]:
         target = int(round(ratio * n_faces))
         rec = dict(base, asset_id=uid, ratio=ratio, target_faces=target, faces=None, vertices=None, uid=uid,
                    path=os.path.join(out_dir, "meshes", f"{uid}.ply"), reason="",
-                   name=f"{ref.name or os.path.basename(ref.path)} (decimated to {variant_percent(ratio)}% of its faces)")
+                   name=f"{ref.name or os.path.basename(ref.path)} ({'decimated' if ratio < 1 else 'edges split'} "
+                        f"to {variant_percent(ratio)}% of its faces)")
         out.append(rec)
         if target < config.min_faces:
             rec.update(status=SKIPPED, path="",
                        reason=f"target {target} faces < {config.min_faces} (--min-lod-faces)")
             continue
         try:
-            v, f = run_guarded(decimate, mesh.vertices, mesh.faces, target, limits=config.normalize.limits())
+            v, f = run_guarded(decimate if ratio < 1 else densify, mesh.vertices, mesh.faces, target,
+                               limits=config.normalize.limits())
         except AssetError as err:
             rec.update(status=AssetStatus.FAILED, reason=str(err), path="")
             continue
         rec.update(faces=len(f), vertices=len(v))
-        if len(f) > config.max_overshoot * target:
+        if ratio < 1 and len(f) > config.max_overshoot * target:
             rec.update(status=SKIPPED, path="",
                        reason=f"decimation stopped at {len(f)} faces for a target of {target} (nothing left to collapse)")
             continue

@@ -9,7 +9,7 @@ import pytest
 from conftest import SAMPLE_CORPUS, write_obj
 from pipeline.cli import main
 from pipeline.eval.metrics import mesh_distance_metrics
-from pipeline.geometry.lod import decimate
+from pipeline.geometry.lod import decimate, densify
 from pipeline.geometry.mesh import edge_face_counts
 from pipeline.io.inputs import expand_inputs
 from pipeline.run.lod import LodConfig, variant_uid
@@ -63,8 +63,41 @@ def test_decimate_refuses_a_target_that_is_not_a_reduction():
         decimate(mesh.vertices, mesh.faces, len(mesh.faces))
 
 
+@pytest.mark.parametrize("path", [FOX, SAMPLE_CORPUS / "obj/manifold_openscad-nonmanifold-crash.obj"])
+def test_densify_splits_edges_without_changing_the_surface(path):
+    import trimesh
+
+    mesh = clean(path)
+    before = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
+    for ratio in (1.3, 2.0, 4.0):
+        target = round(ratio * len(mesh.faces))
+        v, f = densify(mesh.vertices, mesh.faces, target)
+        after = trimesh.Trimesh(v, f, process=False)
+        assert target <= len(f) <= target + 8  # the last split edge adds one face per face on it
+        assert np.array_equal(v[: len(mesh.vertices)], mesh.vertices)  # old vertices stay, new ones are added
+        assert np.isclose(after.area, before.area, rtol=1e-9)  # the same surface, cut finer
+        assert after.is_winding_consistent == before.is_winding_consistent
+        assert after.is_watertight == before.is_watertight  # no T-junction opens a crack
+        edges, counts = edge_face_counts(f, len(v))
+        e0, c0 = edge_face_counts(mesh.faces, len(mesh.vertices))
+        # every edge keeps its number of faces: a split boundary edge is two boundary edges, a
+        # non-manifold one two non-manifold ones, interior edges stay interior
+        for k in (1, 2, 3):
+            assert (counts == k).sum() >= (c0 == k).sum()
+        assert (counts > 3).sum() == 0 or (c0 > 3).sum() > 0
+        assert (after.area_faces > 0).all()  # a clean mesh has no zero-area face; halves of one have none
+    long_edge = np.linalg.norm(np.diff(mesh.vertices[e0], axis=1)[:, 0], axis=1).max()
+    v, f = densify(mesh.vertices, mesh.faces, round(1.3 * len(mesh.faces)))
+    e1, _ = edge_face_counts(f, len(v))
+    assert np.linalg.norm(np.diff(v[e1], axis=1)[:, 0], axis=1).max() < long_edge  # the longest went first
+    with pytest.raises(ValueError, match="target_faces"):
+        densify(mesh.vertices, mesh.faces, len(mesh.faces))
+    with pytest.raises(ValueError, match="target_faces"):
+        densify(mesh.vertices, mesh.faces, 4 * len(mesh.faces) + 1)
+
+
 def test_lod_config_refuses_bad_ratios():
-    for ratios in ((), (1.0,), (0.0,), (0.5, 0.501)):
+    for ratios in ((), (1.0,), (0.0,), (0.5, 0.501), (4.5,), (1.5, 1.501)):
         with pytest.raises(ValueError):
             LodConfig(ratios=ratios)
 
@@ -124,7 +157,7 @@ def test_lod_command_writes_variants_and_a_shards_manifest(tmp_path, capsys):
 
 
 def test_lod_command_refuses_a_bad_ratio_before_any_work(tmp_path, capsys):
-    assert main(["lod", str(FOX), "--out", str(tmp_path / "o"), "--ratios", "0.5,1.5"]) == 2
+    assert main(["lod", str(FOX), "--out", str(tmp_path / "o"), "--ratios", "0.5,4.5"]) == 2
     assert "--ratios" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
 
