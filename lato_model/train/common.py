@@ -1,5 +1,6 @@
 """Training utilities shared by the VAE and flow trainers.
 
+- Run folders: :func:`check_run_dir` (refuses to start over a trained run or to write into a dataset).
 - Checkpoints: :func:`save_checkpoint` / :func:`load_checkpoint` (atomic write; read back with
   ``torch.load(weights_only=True)``; a corrupt or foreign file raises :class:`CheckpointError`).
   A checkpoint holds model, optimizer, scheduler, RNG states, the loader's ``state_dict`` and the step.
@@ -26,6 +27,20 @@ CHECKPOINT_FORMAT = "lato-checkpoint-v1"
 
 class CheckpointError(RuntimeError):
     """A checkpoint file that cannot be used (missing, truncated, corrupt, or not ours)."""
+
+
+# ----------------------------------------------------------------------------- run folders
+
+
+def check_run_dir(out_dir: str, checkpoint: str, resume: bool, what: str) -> None:
+    """Refuse ``out_dir`` when it is a dataset folder (a ``lato shards`` run: its ``manifest.json``)
+    or, without ``resume``, when it already holds ``checkpoint`` (a trained ``what``), which a new
+    run would overwrite."""
+    if os.path.isfile(os.path.join(out_dir, "manifest.json")):
+        raise ValueError(f"--out {out_dir} is a dataset folder (it holds manifest.json): give the run a folder "
+                         f"of its own")
+    if not resume and os.path.exists(os.path.join(out_dir, checkpoint)):
+        raise ValueError(f"{out_dir} already holds a trained {what}: pass --resume to continue it, or a new --out")
 
 
 # ----------------------------------------------------------------------------- RNG

@@ -29,9 +29,9 @@ from lato_model.models.latent_flow import LatentFlow, LatentFlowConfig, LatentSt
 from lato_model.models.structure_flow import (OccupancyAEConfig, OccupancyAutoencoder, StructureFlow,
                                               StructureFlowConfig, occupancy_grid)
 from lato_model.sparse import SparseTensor
-from lato_model.train.common import (DistInfo, CheckpointError, MetricLogger, all_reduce_mean, cosine_schedule,
-                                     format_terms, load_checkpoint, make_optimizer, progress, restore,
-                                     save_checkpoint)
+from lato_model.train.common import (DistInfo, CheckpointError, MetricLogger, all_reduce_mean, check_run_dir,
+                                     cosine_schedule, format_terms, load_checkpoint, make_optimizer, progress,
+                                     restore, save_checkpoint)
 
 KINDS = ("structure", "latent")
 CONFIG_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "configs", "flow")
@@ -305,8 +305,7 @@ def train_flow(config: FlowTrainConfig, assets: list[FlowAsset], out_dir: str, *
     after that step (checkpointed), as an interruption would. Returns a summary dict (steps, final
     loss, seconds per step)."""
     ckpt_path = os.path.join(out_dir, CHECKPOINT)
-    if os.path.exists(ckpt_path) and not resume:
-        raise ValueError(f"{out_dir} already holds a trained flow: pass --resume to continue it, or a new --out")
+    check_run_dir(out_dir, CHECKPOINT, resume, "flow")
     if not assets:
         raise ValueError("no training assets")
     if config.kind == "latent" and any(a.latents is None for a in assets):

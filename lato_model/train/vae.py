@@ -16,7 +16,7 @@ import torch
 
 from lato_model.configs import VAEConfig, load_config
 from lato_model.models.vae import TVoxelVAE
-from lato_model.train.common import (DistInfo, MetricLogger, all_reduce_mean, barrier, cosine_schedule,
+from lato_model.train.common import (DistInfo, MetricLogger, check_run_dir, all_reduce_mean, barrier, cosine_schedule,
                                      format_terms, init_distributed, load_checkpoint, make_optimizer, progress,
                                      restore, save_checkpoint)
 
@@ -60,6 +60,7 @@ def train_vae(manifest: str, cfg: VAEConfig | str, out_dir: str, *, steps: int |
     total (default: the config's). Every rank reads its share of each global batch through the
     loader; rank 0 writes the log and checkpoints. ``stop_after`` ends this call after that many
     steps of the schedule (as an interruption would; the tests' resume check). Returns the model."""
+    check_run_dir(out_dir, CHECKPOINT_FILE, resume, "VAE")
     info = dist_info or init_distributed(device=device)
     if resume and os.path.exists(os.path.join(out_dir, CONFIG_FILE)):
         with open(os.path.join(out_dir, CONFIG_FILE)) as fh:

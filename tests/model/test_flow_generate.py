@@ -208,6 +208,9 @@ def test_train_flow_command_from_a_manifest(tmp_path, run_dir):
     assert main(["train-flow", "structure", "--manifest", manifest, "--vae", "tiny", "--config", "tiny",
                  "--steps", "2", "--out", str(out), "--quiet"]) == 2  # exists: needs --resume
     assert main(["train-flow", "structure", "--manifest", manifest, "--vae", "tiny", "--config", "tiny",
+                 "--steps", "2", "--out", str(run_dir), "--quiet"]) == 2  # the dataset folder itself
+    assert not (run_dir / "checkpoint.pt").exists()
+    assert main(["train-flow", "structure", "--manifest", manifest, "--vae", "tiny", "--config", "tiny",
                  "--steps", "3", "--out", str(out), "--quiet", "--resume"]) == 0
     assert main(["train-flow", "structure", "--manifest", manifest, "--vae", "tiny", "--config", "tiny",
                  "--steps", "4", "--out", str(out), "--quiet", "--resume", "--condition", "none"]) == 2  # not its own

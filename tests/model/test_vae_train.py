@@ -107,6 +107,21 @@ def test_reconstruct_writes_meshes_and_metrics(vae_run, tmp_path):
         assert mesh.faces.min() >= 0 and mesh.faces.max() < len(mesh.vertices)
 
 
+def test_a_trained_run_or_a_dataset_folder_is_not_overwritten(vae_run, tmp_path):
+    from pipeline.cli import main
+
+    run = tmp_path / "run"
+    train_vae(str(vae_run), _cfg(), str(run), steps=1, show_progress=False)
+    before = (run / "checkpoint.pt").read_bytes()
+    with pytest.raises(ValueError, match="already holds a trained VAE: pass --resume"):
+        train_vae(str(vae_run), _cfg(), str(run), steps=1, show_progress=False)
+    assert (run / "checkpoint.pt").read_bytes() == before
+    shards_files = sorted(p.name for p in vae_run.iterdir())
+    assert main(["train-vae", "--manifest", str(vae_run), "--config", "tiny", "--out", str(vae_run), "--steps", "1",
+                 "--quiet"]) == 2  # --out the dataset itself: refused before anything is written
+    assert sorted(p.name for p in vae_run.iterdir()) == shards_files
+
+
 def test_corrupt_run_checkpoint_is_refused(vae_run, tmp_path):
     from lato_model.train.common import CheckpointError
 
