@@ -111,15 +111,16 @@ def reconstruct_run(run_dir: str, manifest: str, out_dir: str, *, limit: int | N
 
 
 def format_table(rows: list[dict], median: dict) -> str:
-    """One line per asset (model | oracle) and the medians."""
-    head = f"{'asset_id':34s} {'verts':>6s} " + " ".join(f"{k:>14s}" for k in TABLE_KEYS) + "   oracle: face_recall cd_l1"
+    """One line per asset (its label vertices, the decoded mesh's vertices, the model's metrics | the
+    oracle's) and the medians."""
+    head = f"{'asset_id':34s} {'verts':>6s} {'decoded':>7s} " + " ".join(f"{k:>14s}" for k in TABLE_KEYS) + "   oracle: face_recall cd_l1"
     lines = [head]
 
     def fmt(r):
         return " ".join(f"{r.get(k, math.nan):14.4f}" for k in TABLE_KEYS) + \
             f"   {r.get('oracle_face_recall', math.nan):.4f} {r.get('oracle_cd_l1', math.nan):.5f}"
     for r in rows:
-        lines.append(f"{r['asset_id'][:34]:34s} {r['n_label_vertices']:6d} " + fmt(r))
+        lines.append(f"{r['asset_id'][:34]:34s} {r['n_label_vertices']:6d} {r['n_vertices']:7d} " + fmt(r))
     if rows:
-        lines.append(f"{'median of ' + str(len(rows)) + ' assets':34s} {'':6s} " + fmt(median))
+        lines.append(f"{'median of ' + str(len(rows)) + ' assets':34s} {'':6s} {'':7s} " + fmt(median))
     return "\n".join(lines)

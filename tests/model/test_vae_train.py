@@ -81,7 +81,7 @@ def test_ddp_two_processes_match_one(vae_run, tmp_path):
     _close({k: torch.tensor(v) for k, v in w0.items()}, _state(single), tol=1e-4)
 
 
-def test_reconstruct_writes_meshes_and_metrics(vae_run, tmp_path):
+def test_reconstruct_writes_meshes_and_metrics(vae_run, tmp_path, capsys):
     import trimesh
 
     from pipeline.cli import main
@@ -96,6 +96,11 @@ def test_reconstruct_writes_meshes_and_metrics(vae_run, tmp_path):
                  "--metric-points", "2000", "--quiet"]) == 0
     rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
     assert len(rows) == 2
+    table = capsys.readouterr().out.splitlines()
+    assert table[0].split()[:3] == ["asset_id", "verts", "decoded"]
+    for r in rows:  # each asset's line: its id, its label vertices, the decoded mesh's vertices
+        line = next(x for x in table if x.startswith(r["asset_id"][:34]))
+        assert line.split()[1:3] == [str(r["n_label_vertices"]), str(r["n_vertices"])]
     keys = {"asset_id", "mesh", "vertex_precision", "vertex_recall", "vertex_f1", "edge_precision", "edge_recall",
             "edge_f1", "face_recall", "face_precision", "cd_l1", "cd_l2", "hd", "nc", "oracle_face_recall",
             "oracle_cd_l1"}
