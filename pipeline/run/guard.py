@@ -121,6 +121,9 @@ def _limit_memory(extra: int) -> None:
     resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
 
 
+_WAIT_SLICE_S = 0.25
+
+
 def _read_all(fd: int, timeout_s: float) -> tuple[bytes, bool]:
     deadline = time.monotonic() + timeout_s
     chunks = []
@@ -128,9 +131,11 @@ def _read_all(fd: int, timeout_s: float) -> tuple[bytes, bool]:
         left = deadline - time.monotonic()
         if left <= 0:
             return b"", True
-        ready, _, _ = select.select([fd], [], [], left)
+        # wait in slices: a Ctrl-C whose signal the kernel gave to another thread does not interrupt
+        # this select, and Python only runs its handler (KeyboardInterrupt) when the wait returns
+        ready, _, _ = select.select([fd], [], [], min(left, _WAIT_SLICE_S))
         if not ready:
-            return b"", True
+            continue
         chunk = os.read(fd, _READ_CHUNK)
         if not chunk:
             return b"".join(chunks), False

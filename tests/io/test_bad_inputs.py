@@ -228,10 +228,14 @@ def test_guard_leaves_no_child_behind_on_interrupt():
     import threading
 
     children_before = set(os.listdir("/proc"))
-    timer = threading.Timer(0.5, lambda: os.kill(os.getpid(), sig.SIGINT))
+    # the signal lands on the timer's thread, not the main one (as the kernel may do with a real
+    # Ctrl-C): the guard's wait must still see it, not sit out the 30 s timeout
+    timer = threading.Timer(0.5, lambda: sig.pthread_kill(threading.get_ident(), sig.SIGINT))
     timer.start()
+    start = time.monotonic()
     with pytest.raises(KeyboardInterrupt):
         run_guarded(_hang, limits=GuardLimits(timeout_s=30, max_memory_bytes=1 << 30))
+    assert time.monotonic() - start < 10
     time.sleep(0.2)
     hung = [p for p in set(os.listdir("/proc")) - children_before if p.isdigit() and _is_child_of_us(p)]
     assert hung == []
