@@ -36,8 +36,10 @@ def check_run_dir(out_dir: str, checkpoint: str, resume: bool, what: str) -> Non
     """Refuse ``out_dir`` when it is a dataset folder (a ``lato shards`` run: its ``manifest.json``)
     or, without ``resume``, when it already holds ``checkpoint`` (a trained ``what``), which a new
     run would overwrite."""
-    if os.path.isfile(os.path.join(out_dir, "manifest.json")):
-        raise ValueError(f"--out {out_dir} is a dataset folder (it holds manifest.json): give the run a folder "
+    from pipeline.format.layout import MANIFEST_FILE
+
+    if os.path.isfile(os.path.join(out_dir, MANIFEST_FILE)):
+        raise ValueError(f"--out {out_dir} is a dataset folder (it holds {MANIFEST_FILE}): give the run a folder "
                          f"of its own")
     if not resume and os.path.exists(os.path.join(out_dir, checkpoint)):
         raise ValueError(f"{out_dir} already holds a trained {what}: pass --resume to continue it, or a new --out")

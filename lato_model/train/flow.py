@@ -475,9 +475,10 @@ def train_flow_from_manifest(kind: str, manifest: str, vae: str, out_dir: str, *
         raise ValueError(f"flow kind must be one of {KINDS}, got {kind!r}")
     if resume and os.path.isfile(os.path.join(out_dir, RUN_CONFIG)):
         saved = read_run_config(out_dir)["train"]
-        if condition is not None and condition != saved["model"].get("condition", "vertices"):
-            raise ValueError(f"{out_dir} was trained with condition {saved['model'].get('condition', 'vertices')!r}; "
-                             f"--resume cannot change it to {condition!r}")
+        trained_with = FlowTrainConfig.from_dict(saved).model_config().condition
+        if condition is not None and condition != trained_with:
+            raise ValueError(f"{out_dir} was trained with condition {trained_with!r}; --resume cannot change it to "
+                             f"{condition!r}")
         saved.update({k: v for k, v in {"steps": steps, "batch_size": batch_size}.items() if v is not None})
         cfg = FlowTrainConfig.from_dict(saved)
     else:

@@ -16,9 +16,9 @@ import torch
 
 from lato_model.configs import VAEConfig, load_config
 from lato_model.models.vae import TVoxelVAE
-from lato_model.train.common import (DistInfo, MetricLogger, check_run_dir, all_reduce_mean, barrier, cosine_schedule,
-                                     format_terms, init_distributed, load_checkpoint, make_optimizer, progress,
-                                     restore, save_checkpoint)
+from lato_model.train.common import (DistInfo, MetricLogger, all_reduce_mean, barrier, check_run_dir,
+                                     cosine_schedule, format_terms, init_distributed, load_checkpoint,
+                                     make_optimizer, progress, restore, save_checkpoint)
 
 CONFIG_FILE = "config.json"
 CHECKPOINT_FILE = "checkpoint.pt"

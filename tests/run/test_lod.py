@@ -69,6 +69,7 @@ def test_densify_splits_edges_without_changing_the_surface(path):
 
     mesh = clean(path)
     before = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
+    e0, c0 = edge_face_counts(mesh.faces, len(mesh.vertices))
     for ratio in (1.3, 2.0, 4.0):
         target = round(ratio * len(mesh.faces))
         v, f = densify(mesh.vertices, mesh.faces, target)
@@ -79,7 +80,6 @@ def test_densify_splits_edges_without_changing_the_surface(path):
         assert after.is_winding_consistent == before.is_winding_consistent
         assert after.is_watertight == before.is_watertight  # no T-junction opens a crack
         edges, counts = edge_face_counts(f, len(v))
-        e0, c0 = edge_face_counts(mesh.faces, len(mesh.vertices))
         # every edge keeps its number of faces: a split boundary edge is two boundary edges, a
         # non-manifold one two non-manifold ones, interior edges stay interior
         for k in (1, 2, 3):
