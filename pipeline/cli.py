@@ -132,13 +132,14 @@ def cmd_shards(args) -> int:
 
 def cmd_lod(args) -> int:
     from pipeline.run.executors import make_executor
-    from pipeline.run.lod import LodConfig, run_lod, summary_text
+    from pipeline.run.lod import LodConfig, is_level, run_lod, summary_text
     from pipeline.run.normalize import preload
 
     validate_options(args)
     try:  # LodConfig checks --ratios and --min-lod-faces, naming them
         config = LodConfig(ratios=tuple(_values(args.ratios, "--ratios")), min_faces=args.min_lod_faces,
-                           normalize=normalize_config(args))
+                           normalize=normalize_config(args),
+                           faces=tuple(_values(args.faces, "--faces")) if args.faces else ())
     except ValueError as err:
         raise UsageError(str(err)) from None
     _check_inputs_exist(args.inputs)
@@ -148,7 +149,7 @@ def cmd_lod(args) -> int:
     finally:
         executor.close()
     print(summary_text(records, args.out))
-    failed = sum(r["status"] == AssetStatus.FAILED for r in records if r["ratio"] == 1.0)
+    failed = sum(r["status"] == AssetStatus.FAILED for r in records if not is_level(r))
     return _exit_code(failed, args.max_failed)
 
 
@@ -341,9 +342,15 @@ def cmd_train_vae(args) -> int:
 
     if args.threads:
         torch.set_num_threads(args.threads)
-    cfg = load_config(args.config, steps=args.steps, batch_size=args.batch_size, lr=args.lr)
+    config = args.config or "compact"
+    if args.init and not args.config:  # fine-tune in the init run's own architecture
+        config = os.path.join(args.init, "config.json")
+        if not os.path.isfile(config):
+            raise UsageError(f"--init {args.init} is not a VAE run folder (no config.json)")
+    cfg = load_config(config, steps=args.steps, batch_size=args.batch_size, lr=args.lr)
     model = train_vae(args.manifest, cfg, args.out, steps=args.steps, resume=args.resume, seed=args.seed,
-                      num_workers=args.num_workers, device=args.device, show_progress=not args.quiet)
+                      num_workers=args.num_workers, device=args.device, show_progress=not args.quiet,
+                      init=args.init)
     print(f"trained {cfg.name} VAE ({sum(p.numel() for p in model.parameters()):,} parameters); run in {args.out}")
     return 0
 
@@ -371,9 +378,13 @@ def _add_vae_commands(sub) -> None:
                                    "state) and log.csv; --resume continues exactly. Data-parallel: `torchrun "
                                    "--nproc_per_node N -m pipeline.cli train-vae ...` (gloo on CPU, nccl on GPUs).")
     p.add_argument("--manifest", required=True, metavar="M", help="manifest.json of a `lato shards` run (or its folder)")
-    p.add_argument("--config", default="compact",
-                   help=f"VAE config: one of {', '.join(available())}, or a .json path (default compact)")
+    p.add_argument("--config", default=None,
+                   help=f"VAE config: one of {', '.join(available())}, or a .json path (default compact; with "
+                        f"--init, the init run's)")
     p.add_argument("--out", required=True, metavar="RUN", help="run folder to write")
+    p.add_argument("--init", default=None, metavar="RUN0",
+                   help="fine-tune: start from the weights of the VAE run RUN0 (a new optimiser, schedule and data "
+                        "order; --steps, --lr and --batch-size apply as given)")
     p.add_argument("--steps", type=int, default=None, help="optimiser steps in all (default: the config's)")
     p.add_argument("--batch-size", type=int, default=None, help="assets per step per process (default: the config's)")
     p.add_argument("--lr", type=float, default=None, help="peak learning rate (default: the config's)")
@@ -440,7 +451,8 @@ def build_parser() -> argparse.ArgumentParser:
                                    "manifest for `lato shards`",
                        description="Normalize every asset and bring it to each --ratios share of its faces: below 1 by "
                                    "quadric edge collapse, above 1 (up to 4) by splitting its longest edges; write "
-                                   "DIR/meshes/<asset id>-lod<percent>.ply, DIR/lod.jsonl (one record per asset and level) "
+                                   "DIR/meshes/<asset id>-lod<percent>.ply (or, with --faces, to each of the same face counts: "
+                                   "<asset id>-faces<count>.ply), DIR/lod.jsonl (one record per asset and level) "
                                    "and DIR/manifest.jsonl (the originals and their variants: the input of `lato shards`). "
                                    "The same shape at several vertex counts is what teaches the latent flow its "
                                    "vertex-count condition.")
@@ -449,6 +461,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ratios", default="0.5,0.25", metavar="LIST",
                    help="face-count ratios of the variants, comma-separated, each in (0, 1) (decimate) or (1, 4] "
                         "(split the longest edges) (default 0.5,0.25)")
+    p.add_argument("--faces", default="", metavar="LIST",
+                   help="absolute face counts instead of --ratios, comma-separated (e.g. 2000,1000,500,250): every "
+                        "asset at each count it can reach (decimated below its own, edges split up to 4 times it), "
+                        "so that the vertex count cannot be read off the shape; variants are <asset id>-faces<count>")
     p.add_argument("--min-lod-faces", type=int, default=64, help="no variant below this many faces (default 64)")
     _add_normalize_options(p)
     _add_run_options(p, default_workers=0, run_folder=False)

@@ -53,13 +53,29 @@ def load_run(run_dir: str, map_location="cpu") -> tuple[TVoxelVAE, dict]:
     return model.eval(), payload
 
 
+def init_weights(model: TVoxelVAE, run_dir: str, map_location="cpu") -> int:
+    """Load the weights of the VAE run ``run_dir`` into ``model`` (fine-tuning); returns that run's
+    step. Raises ValueError naming both configs when the architectures differ."""
+    payload = load_checkpoint(os.path.join(run_dir, CHECKPOINT_FILE), map_location)
+    try:
+        model.load_state_dict(payload["model"])
+    except RuntimeError as err:
+        theirs = VAEConfig.from_dict(payload["config"]).name if payload.get("config") else "?"
+        raise ValueError(f"--init {run_dir}: its {theirs!r} VAE does not fit this run's {model.cfg.name!r} config "
+                         f"({str(err).splitlines()[0]}); leave --config out to take the init run's") from None
+    return int(payload["step"])
+
+
 def train_vae(manifest: str, cfg: VAEConfig | str, out_dir: str, *, steps: int | None = None, resume: bool = False,
               seed: int = 0, num_workers: int = 0, device: str | None = None, show_progress: bool = True,
-              dist_info: DistInfo | None = None, stop_after: int | None = None) -> TVoxelVAE:
+              dist_info: DistInfo | None = None, stop_after: int | None = None,
+              init: str | None = None) -> TVoxelVAE:
     """Train (or, with ``resume``, continue) a VAE in ``out_dir`` for ``steps`` optimiser steps in
     total (default: the config's). Every rank reads its share of each global batch through the
     loader; rank 0 writes the log and checkpoints. ``stop_after`` ends this call after that many
-    steps of the schedule (as an interruption would; the tests' resume check). Returns the model."""
+    steps of the schedule (as an interruption would; the tests' resume check). ``init`` (a VAE run
+    folder) fine-tunes: a new run starts from that run's weights, with its own optimiser, schedule
+    and data order (a resumed run takes everything from its own checkpoint). Returns the model."""
     check_run_dir(out_dir, CHECKPOINT_FILE, resume, "VAE")
     info = dist_info or init_distributed(device=device)
     if resume and os.path.exists(os.path.join(out_dir, CONFIG_FILE)):
@@ -81,6 +97,8 @@ def train_vae(manifest: str, cfg: VAEConfig | str, out_dir: str, *, steps: int |
         step = restore(payload, model=model, optimizer=opt, scheduler=sched)
         if payload.get("loader") is not None:
             loader.load_state_dict(payload["loader"])
+    elif init:
+        init_weights(model, init, info.device)
     if info.is_main:
         os.makedirs(out_dir, exist_ok=True)
         with open(os.path.join(out_dir, CONFIG_FILE), "w") as fh:

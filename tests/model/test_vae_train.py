@@ -136,3 +136,28 @@ def test_corrupt_run_checkpoint_is_refused(vae_run, tmp_path):
     (run / "checkpoint.pt").write_bytes(data[:1000])
     with pytest.raises(CheckpointError, match="corrupt or truncated"):
         load_run(str(run))
+
+
+def test_init_fine_tunes_from_another_runs_weights(vae_run, tmp_path):
+    """--init: a new run starts from the given run's weights (its own optimiser and schedule); a config
+    whose architecture differs is refused, naming --init."""
+    from pipeline.cli import main
+
+    base = tmp_path / "base"
+    trained = train_vae(str(vae_run), _cfg(), str(base), steps=3, show_progress=False)
+    start = train_vae(str(vae_run), _cfg(), str(tmp_path / "ft0"), steps=2, stop_after=0, init=str(base),
+                      show_progress=False)
+    _close(_state(trained), _state(start), tol=0)
+    fresh = train_vae(str(vae_run), _cfg(), str(tmp_path / "fresh"), steps=2, stop_after=0, show_progress=False)
+    assert any(not torch.equal(a, b) for a, b in zip(_state(fresh).values(), _state(trained).values()))
+    with pytest.raises(ValueError, match="--init"):
+        train_vae(str(vae_run), _cfg(width=24), str(tmp_path / "bad"), steps=1, init=str(base), show_progress=False)
+
+    # the command: no --config takes the init run's own (with --steps applied), and the run trains on from there
+    assert main(["train-vae", "--manifest", str(vae_run), "--init", str(base), "--out", str(tmp_path / "ft"),
+                 "--steps", "2", "--quiet"]) == 0
+    saved = json.loads((tmp_path / "ft" / "config.json").read_text())
+    assert saved == {**json.loads((base / "config.json").read_text()), "steps": 2}
+    assert load_checkpoint(str(tmp_path / "ft" / "checkpoint.pt"))["step"] == 2
+    assert main(["train-vae", "--manifest", str(vae_run), "--init", str(vae_run), "--out", str(tmp_path / "x"),
+                 "--quiet"]) == 2

@@ -5,6 +5,7 @@ import json
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+import trimesh
 
 from conftest import SAMPLE_CORPUS, write_obj
 from pipeline.cli import main
@@ -168,3 +169,40 @@ def test_is_variant_names_only_this_stages_uids():
     assert is_variant(variant_uid("d97044e701822bac5a62696459b27d7b", 0.25))
     assert not is_variant("d97044e701822bac5a62696459b27d7b")
     assert not is_variant("my-lodge") and not is_variant("-lod50") and not is_variant("x-lod")
+
+
+def test_lod_faces_brings_every_asset_to_the_same_counts(tmp_path):
+    """--faces: absolute targets, decimated below the asset's own count and edges split above it (up to 4x);
+    the asset's own count and targets out of reach are skipped with the reason."""
+    from pipeline.run.lod import faces_uid, is_level, is_variant
+
+    out = tmp_path / "lod"
+    assert main(["lod", str(FOX), str(CHAIR), "--out", str(out), "--faces", "300,1000,3006,20000", "--quiet"]) == 0
+    records = [json.loads(x) for x in (out / "lod.jsonl").read_text().splitlines()]
+    inputs = [r for r in records if not is_level(r)]
+    assert [r["faces"] for r in inputs] == [576, 3006]
+    for src in inputs:
+        by_target = {r["target_faces"]: r for r in records if r["variant_of"] == src["asset_id"] and is_level(r)}
+        assert sorted(by_target) == [300, 1000, 3006, 20000]
+        for target, rec in by_target.items():
+            assert rec["asset_id"] == faces_uid(src["asset_id"], target) and is_variant(rec["asset_id"])
+            if target == src["faces"]:
+                assert rec["status"] == "skipped" and "itself has" in rec["reason"]
+            elif target > 4 * src["faces"]:
+                assert rec["status"] == "skipped" and "4 x" in rec["reason"]
+            else:  # decimated (at most 25% over) or densified (exactly the target: one split adds 1 or 2 faces)
+                assert rec["status"] == "ok", rec
+                assert rec["ratio"] == round(target / src["faces"], 4)
+                assert target <= rec["faces"] <= (1.25 * target if target < src["faces"] else target + 1)
+                mesh = trimesh.load(rec["path"], process=False)
+                assert len(mesh.faces) == rec["faces"]
+    rows = [json.loads(x) for x in (out / "manifest.jsonl").read_text().splitlines()]
+    fox, chair = (r["asset_id"] for r in inputs)  # the originals first, then each one's variants, largest first
+    assert [r.get("uid", "") for r in rows] == ["", faces_uid(fox, 1000), faces_uid(fox, 300),
+                                                 "", faces_uid(chair, 1000), faces_uid(chair, 300)]
+    assert "edges split to 1000 faces" in rows[1]["name"] and "decimated to 300 faces" in rows[2]["name"]
+    with pytest.raises(ValueError):
+        LodConfig(faces=(500, 500))
+    with pytest.raises(ValueError):
+        LodConfig(faces=(0,))
+    assert not is_variant("x-faces") and not is_variant("-faces20")
