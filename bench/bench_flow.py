@@ -11,7 +11,8 @@ Prints markdown tables:
 3. geometry-conditioned remeshing (`lato remesh` on each manifest asset, requested = its vertex count)
    next to the VAE's reconstruction of the same asset: Chamfer L1 / L2 to the asset's clean mesh;
 4. (``--sections control``) vertex-count control at a fixed structure: each original asset remeshed
-   at ``--factors`` times its own vertex count, median generated count over seeds.
+   at ``--factors`` times its own vertex count (or at the absolute ``--counts``), median generated
+   count over seeds (``--limit``: the first N original assets).
 The structure, remesh and control tables take the manifest's original assets, not the decimated
 variants of a ``lato lod`` run (``pipeline.run.lod.is_variant``).
 With --plot, also writes the two flows' training-loss curves (matplotlib PNG).
@@ -147,33 +148,42 @@ def remesh_vs_vae(models, manifest: str, sampler: SamplerConfig, seed: int) -> N
     print(f"| **mean** | | | {mean['r1']} | {mean['r2']} | | {mean['v1']} | {mean['v2']} |")
 
 
-def remesh_control(models, manifest: str, factors: list[float], sampler: SamplerConfig, seeds: list[int]) -> None:
+def remesh_control(models, manifest: str, factors: list[float], sampler: SamplerConfig, seeds: list[int],
+                   counts: list[int] | None = None, limit: int | None = None) -> None:
     """Vertex-count control at a fixed structure: each original asset of the manifest (not its LOD
-    variants) remeshed at ``factor x`` its own vertex count; median generated vertices over seeds."""
+    variants; the first ``limit``) remeshed at ``factor x`` its own vertex count, or at each of the
+    absolute ``counts``; median generated vertices over seeds."""
     from lato_model.train.vae import make_loader
 
-    print("| asset | vertices (c_v of the asset) | " + " | ".join(f"×{f:g}" for f in factors) + " | rises |")
-    print("|---|---:|" + "---:|" * len(factors) + "---|")
+    heads = [f"{c:,}" for c in counts] if counts else [f"×{f:g}" for f in factors]
+    print("| asset | vertices (c_v of the asset) | " + " | ".join(heads) + " | rises |")
+    print("|---|---:|" + "---:|" * len(heads) + "---|")
     rising = 0
     n_assets = 0
+    pairs = []
     for batch in make_loader(manifest, models.vae.cfg, shuffle=False, batch_size=1, drop_last=False):
         if is_variant(batch["asset_id"][0]):
             continue
+        if limit is not None and n_assets >= limit:
+            break
         gv, gf = batch["vertices"][0], batch["faces"][0]
         n = int(batch["n_vertices"][0])
         medians = []
-        for factor in factors:
-            counts = []
+        for target in (counts or [max(int(round(f * n)), 1) for f in factors]):
+            got = []
             for s in seeds:
-                rv, rf, _ = remesh(models, gv, gf, max(int(round(factor * n)), 1), s, sampler)
-                counts.append(mesh_summary(rv, rf)["vertices"] if len(rf) else 0)
-            medians.append(statistics.median(counts))
+                rv, rf, _ = remesh(models, gv, gf, target, s, sampler)
+                got.append(mesh_summary(rv, rf)["vertices"] if len(rf) else 0)
+                pairs.append((target, got[-1]))
+            medians.append(statistics.median(got))
         up = all(b > a for a, b in zip(medians, medians[1:]))
         rising += up
         n_assets += 1
         print(f"| {batch['asset_id'][0][:8]} | {n:,} | " + " | ".join(f"{m:,.0f}" for m in medians)
               + f" | {'yes' if up else 'no'} |", flush=True)
-    print(f"\n{rising} of {n_assets} assets: median generated count strictly rising with the requested count")
+    rho = spearmanr(*zip(*pairs)).statistic if len(pairs) > 2 else float("nan")
+    print(f"\n{rising} of {n_assets} assets: median generated count strictly rising with the requested count; "
+          f"Spearman rho (requested, generated) over {len(pairs)} meshes {rho:.3f}")
 
 
 def plot_losses(runs: dict[str, str], path: str) -> None:
@@ -218,6 +228,9 @@ def main() -> int:
     ap.add_argument("--plot", default=None, help="write the loss curves of both runs to this PNG")
     ap.add_argument("--factors", default="0.25,0.5,1,1.5",
                     help="control section: requested = factor x each asset's own vertex count (comma separated)")
+    ap.add_argument("--counts", default=None,
+                    help="control section: these absolute vertex counts for every asset instead of --factors")
+    ap.add_argument("--limit", type=int, default=None, help="control section: the first N original assets only")
     ap.add_argument("--sections", default="structure,generate,remesh",
                     help="which tables to print (comma separated: structure, generate, remesh, control)")
     args = ap.parse_args()
@@ -246,7 +259,8 @@ def main() -> int:
         print()
     if "control" in sections:
         remesh_control(models, args.manifest, [float(x) for x in args.factors.split(",")], sampler,
-                       list(range(args.seeds)))
+                       list(range(args.seeds)), counts=[int(x) for x in args.counts.split(",")] if args.counts else None,
+                       limit=args.limit)
     return 0
 
 
