@@ -137,7 +137,9 @@ def cmd_lod(args) -> int:
 
     validate_options(args)
     try:  # LodConfig checks --ratios and --min-lod-faces, naming them
-        config = LodConfig(ratios=tuple(_values(args.ratios, "--ratios")), min_faces=args.min_lod_faces,
+        if args.faces and args.ratios:
+            raise ValueError("give --ratios or --faces, not both")
+        config = LodConfig(ratios=tuple(_values(args.ratios or "0.5,0.25", "--ratios")), min_faces=args.min_lod_faces,
                            normalize=normalize_config(args),
                            faces=tuple(_values(args.faces, "--faces")) if args.faces else ())
     except ValueError as err:
@@ -458,7 +460,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "vertex-count condition.")
     p.add_argument("inputs", nargs="+", metavar="INPUT", help="mesh files, folders (recursive) or manifests")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
-    p.add_argument("--ratios", default="0.5,0.25", metavar="LIST",
+    p.add_argument("--ratios", default=None, metavar="LIST",
                    help="face-count ratios of the variants, comma-separated, each in (0, 1) (decimate) or (1, 4] "
                         "(split the longest edges) (default 0.5,0.25)")
     p.add_argument("--faces", default="", metavar="LIST",

@@ -160,6 +160,10 @@ def test_lod_command_writes_variants_and_a_shards_manifest(tmp_path, capsys):
 def test_lod_command_refuses_a_bad_ratio_before_any_work(tmp_path, capsys):
     assert main(["lod", str(FOX), "--out", str(tmp_path / "o"), "--ratios", "0.5,4.5"]) == 2
     assert "--ratios" in capsys.readouterr().err
+    assert main(["lod", str(FOX), "--out", str(tmp_path / "o"), "--faces", "100,100.5"]) == 2
+    assert "--faces" in capsys.readouterr().err
+    assert main(["lod", str(FOX), "--out", str(tmp_path / "o"), "--faces", "100", "--ratios", "0.5"]) == 2
+    assert "not both" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
 
 
