@@ -22,11 +22,7 @@ from scipy.stats import spearmanr
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from pipeline.run.lod import is_variant  # noqa: E402
-
-
-def shape_of(asset_id: str) -> str:
-    return asset_id.rsplit("-", 1)[0] if is_variant(asset_id) else asset_id
+from pipeline.run.lod import variant_source  # noqa: E402
 
 
 def by_shape(path: str) -> dict[str, list[tuple[int, int]]]:
@@ -35,7 +31,7 @@ def by_shape(path: str) -> dict[str, list[tuple[int, int]]]:
     with open(path) as fh:
         for line in fh:
             r = json.loads(line)
-            shapes[shape_of(r["asset_id"])].append((int(r["n_label_vertices"]), int(r["n_vertices"])))
+            shapes[variant_source(r["asset_id"])].append((int(r["n_label_vertices"]), int(r["n_vertices"])))
     return {k: sorted(v) for k, v in shapes.items() if len({t for t, _ in v}) >= 2}
 
 
@@ -67,9 +63,10 @@ def main() -> int:
     print("| run | shapes (≥ 2 levels) | median within-shape Spearman rho | decoded count rising strictly | "
           "median abs(decoded / label − 1) |")
     print("|---|---:|---:|---:|---:|")
-    for name, path in [(args.metrics, args.metrics)] + ([(args.baseline, args.baseline)] if args.baseline else []):
-        rho, rising, n, err = summary(by_shape(path))
-        print(f"| {os.path.dirname(name) or name} | {n} | {rho:.3f} | {rising} of {n} | {err:.3f} |")
+    runs = [(args.metrics, shapes)] + ([(args.baseline, by_shape(args.baseline))] if args.baseline else [])
+    for path, run_shapes in runs:
+        rho, rising, n, err = summary(run_shapes)
+        print(f"| {os.path.dirname(path) or path} | {n} | {rho:.3f} | {rising} of {n} | {err:.3f} |")
     return 0
 
 

@@ -340,15 +340,15 @@ def cmd_train_vae(args) -> int:
     import torch
 
     from lato_model.configs import load_config
-    from lato_model.train.vae import train_vae
+    from lato_model.train.vae import CONFIG_FILE, train_vae
 
     if args.threads:
         torch.set_num_threads(args.threads)
     config = args.config or "compact"
     if args.init and not args.config:  # fine-tune in the init run's own architecture
-        config = os.path.join(args.init, "config.json")
+        config = os.path.join(args.init, CONFIG_FILE)
         if not os.path.isfile(config):
-            raise UsageError(f"--init {args.init} is not a VAE run folder (no config.json)")
+            raise UsageError(f"--init {args.init} is not a VAE run folder (no {CONFIG_FILE})")
     cfg = load_config(config, steps=args.steps, batch_size=args.batch_size, lr=args.lr)
     model = train_vae(args.manifest, cfg, args.out, steps=args.steps, resume=args.resume, seed=args.seed,
                       num_workers=args.num_workers, device=args.device, show_progress=not args.quiet,

@@ -53,9 +53,9 @@ def load_run(run_dir: str, map_location="cpu") -> tuple[TVoxelVAE, dict]:
     return model.eval(), payload
 
 
-def init_weights(model: TVoxelVAE, run_dir: str, map_location="cpu") -> int:
-    """Load the weights of the VAE run ``run_dir`` into ``model`` (fine-tuning); returns that run's
-    step. Raises ValueError naming both configs when the architectures differ."""
+def init_weights(model: TVoxelVAE, run_dir: str, map_location="cpu") -> None:
+    """Load the weights of the VAE run ``run_dir`` into ``model`` (fine-tuning). Raises ValueError
+    naming both configs when the architectures differ."""
     payload = load_checkpoint(os.path.join(run_dir, CHECKPOINT_FILE), map_location)
     try:
         model.load_state_dict(payload["model"])
@@ -63,7 +63,6 @@ def init_weights(model: TVoxelVAE, run_dir: str, map_location="cpu") -> int:
         theirs = VAEConfig.from_dict(payload["config"]).name if payload.get("config") else "?"
         raise ValueError(f"--init {run_dir}: its {theirs!r} VAE does not fit this run's {model.cfg.name!r} config "
                          f"({str(err).splitlines()[0]}); leave --config out to take the init run's") from None
-    return int(payload["step"])
 
 
 def train_vae(manifest: str, cfg: VAEConfig | str, out_dir: str, *, steps: int | None = None, resume: bool = False,

@@ -39,7 +39,7 @@ from pipeline.io.inputs import AssetRef, expand_inputs
 from pipeline.run.guard import run_guarded
 from pipeline.run.normalize import NormalizeConfig, normalize_asset
 
-__all__ = ["LodConfig", "faces_uid", "is_level", "is_variant", "lod_asset", "run_lod", "variant_uid"]
+__all__ = ["LodConfig", "faces_uid", "is_level", "is_variant", "lod_asset", "run_lod", "variant_source", "variant_uid"]
 
 SKIPPED = "skipped"
 MAX_DENSIFY = 4.0  # one pass of edge splits at most quadruples the faces
@@ -79,7 +79,7 @@ def faces_uid(asset_id: str, target: int) -> str:
     return f"{asset_id}-faces{int(target)}"
 
 
-_VARIANT = re.compile(r".+-(lod|faces)[0-9]+")
+_VARIANT = re.compile(r"(.+)-(lod|faces)[0-9]+")
 
 
 def is_variant(asset_id: str) -> bool:
@@ -88,13 +88,18 @@ def is_variant(asset_id: str) -> bool:
     return _VARIANT.fullmatch(asset_id) is not None
 
 
+def variant_source(asset_id: str) -> str:
+    """The original's asset id of a variant written by this stage; any other id unchanged."""
+    m = _VARIANT.fullmatch(asset_id)
+    return m.group(1) if m else asset_id
+
+
 def _levels(config: LodConfig, asset_id: str, n_faces: int) -> list[tuple[str, int, float, str]]:
-    """``(uid, target faces, ratio, what was done)`` per variant of an asset with ``n_faces``."""
+    """``(uid, target faces, ratio, how many faces)`` per variant of an asset with ``n_faces``."""
     if config.faces:
-        return [(faces_uid(asset_id, t), int(t), round(t / n_faces, 4),
-                 f"{'decimated' if t < n_faces else 'edges split'} to {int(t)} faces") for t in config.faces]
-    return [(variant_uid(asset_id, r), int(round(r * n_faces)), r,
-             f"{'decimated' if r < 1 else 'edges split'} to {variant_percent(r)}% of its faces") for r in config.ratios]
+        return [(faces_uid(asset_id, t), int(t), round(t / n_faces, 4), f"{int(t)} faces") for t in config.faces]
+    return [(variant_uid(asset_id, r), int(round(r * n_faces)), r, f"{variant_percent(r)}% of its faces")
+            for r in config.ratios]
 
 
 def _write_ply(path: str, vertices: np.ndarray, faces: np.ndarray) -> None:
@@ -115,10 +120,11 @@ def lod_asset(ref: AssetRef, config: LodConfig, out_dir: str) -> list[dict]:
     if mesh is None:
         return out
     n_faces = len(mesh.faces)
-    for uid, target, ratio, done in _levels(config, record["asset_id"], n_faces):
+    for uid, target, ratio, amount in _levels(config, record["asset_id"], n_faces):
+        done = "decimated" if target < n_faces else "edges split"
         rec = dict(base, asset_id=uid, ratio=ratio, target_faces=target, faces=None, vertices=None, uid=uid,
                    path=os.path.join(out_dir, "meshes", f"{uid}.ply"), reason="",
-                   name=f"{ref.name or os.path.basename(ref.path)} ({done})")
+                   name=f"{ref.name or os.path.basename(ref.path)} ({done} to {amount})")
         out.append(rec)
         skip = ""
         if target < config.min_faces:

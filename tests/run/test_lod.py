@@ -210,3 +210,11 @@ def test_lod_faces_brings_every_asset_to_the_same_counts(tmp_path):
     with pytest.raises(ValueError):
         LodConfig(faces=(0,))
     assert not is_variant("x-faces") and not is_variant("-faces20")
+
+
+def test_variant_source_names_the_original():
+    from pipeline.run.lod import faces_uid, variant_source
+
+    aid = "d97044e701822bac5a62696459b27d7b"
+    assert variant_source(variant_uid(aid, 0.25)) == variant_source(faces_uid(aid, 400)) == aid
+    assert variant_source(aid) == aid and variant_source("my-lodge") == "my-lodge"
