@@ -15,6 +15,8 @@ this module only moves rows between dicts and those files.
 from __future__ import annotations
 
 import hashlib
+import os
+import shutil
 
 import pyarrow as pa
 import pyarrow.compute as pc
@@ -51,6 +53,49 @@ def write_assets(out_dir: str | Store, records: list[dict]) -> str:
     with store.staged(ASSETS_FILE) as path:
         fmt.write_table_atomic(fmt.table_from_rows(rows, fmt.ASSETS_SCHEMA), path)
     return store.join(ASSETS_FILE)
+
+
+class AssetsWriter:
+    """``assets.parquet`` written a row group at a time (``write``), put in place by ``commit``
+    (atomically: a temporary renamed into place, or one whole object on a store); ``close`` without
+    ``commit`` leaves the previous file as it was."""
+
+    def __init__(self, out_dir: str | Store):
+        import tempfile
+        import uuid
+
+        import pyarrow.parquet as pq
+
+        self.store = open_output(out_dir)
+        folder = self.store.join("") if self.store.local else tempfile.mkdtemp(prefix="lato-assets-")
+        self._folder = None if self.store.local else folder
+        self.tmp = os.path.join(folder, f"{ASSETS_FILE}{TMP_MARK}{uuid.uuid4().hex[:8]}")
+        self._writer = pq.ParquetWriter(self.tmp, fmt.ASSETS_SCHEMA, compression=fmt.COMPRESSION,
+                                        write_statistics=["asset_id"])
+        self.rows = 0
+        self._open = True
+
+    def write(self, table) -> None:
+        if table.num_rows or not self.rows:
+            self._writer.write_table(table, row_group_size=max(table.num_rows, 1))
+        self.rows += table.num_rows
+
+    def commit(self) -> str:
+        if self._open:
+            self._writer.close()
+            self._open = False
+        with self.store.staged(ASSETS_FILE) as path:
+            os.replace(self.tmp, path) if self.store.local else shutil.move(self.tmp, path)
+        return self.store.join(ASSETS_FILE)
+
+    def close(self) -> None:
+        if self._open:
+            self._writer.close()
+            self._open = False
+        if os.path.exists(self.tmp):
+            os.remove(self.tmp)
+        if self._folder:
+            shutil.rmtree(self._folder, ignore_errors=True)
 
 
 def read_assets_table(out_dir: str | Store, columns: tuple[str, ...] | None = None,

@@ -8,13 +8,14 @@ noise added to the copies of a seam vertex stops them being welded). Hence:
 * ``group_key(n_faces)``: the key a run groups on (a Dask ``groupby`` on one column of
   ``assets.parquet``; no all-pairs comparison across the corpus);
 * within a group, an asset is compared only with the earlier ones whose ``descriptor`` (the three
-  sorted bounding-box extents of the normalized mesh) differs by at most ``tolerance``, in input
+  sorted bounding-box extents of the normalized mesh, which the normalize stage records with each
+  asset's committed work, so a run loads no mesh to get it) differs by at most ``tolerance``, in input
   order (``NearDuplicateIndex``, incremental, so a run decides an asset once every earlier one is in);
 * ``similarity``: the share of points — vertices and face centroids, so connectivity counts — that
   have a point of the other mesh within ``tolerance`` (1.0 for an exact re-export), the smaller of the
   two directions; ``is_near_duplicate`` when at least ``MIN_SIMILARITY``.
 
-Cost: no extra work per asset at normalize time; per compared pair one k-d tree per mesh,
+Cost: a min / max over the vertices per asset at normalize time; per compared pair one k-d tree per mesh,
 O((N + M) log (N + M)). Not caught: a remesh, decimation or retriangulation (the counts change), a
 mirror or rotation, noise larger than ``tolerance``, a copy that lost or gained faces.
 """
@@ -81,19 +82,24 @@ class NearDuplicateIndex:
         self._first: dict = {}                  # copy -> its first (not a copy)
         self._result: dict = {}                 # item -> (first, similarity) or None
         self._meshes: dict = {}                 # loaded meshes, insertion-ordered (LRU)
+        self._desc: dict = {}                   # descriptors given with ``add``, until used
 
-    def add(self, item, group: str, load) -> tuple | None:
+    def add(self, item, group: str, load, desc=None) -> tuple | None:
         """(first, similarity) when ``item`` (``load() -> (vertices, faces)``) is a near-duplicate of
-        an earlier item, else None. Adding an item again returns its first answer."""
+        an earlier item, else None. ``desc``: the item's ``descriptor`` when known (its mesh is then
+        loaded only to compare it with an earlier one whose descriptor is close). Adding an item
+        again returns its first answer."""
         if item in self._result:
             return self._result[item]
         g = self._groups.setdefault(group, _Group())
         self._loaders[item] = load
         result = None
+        if desc is not None:
+            self._desc[item] = np.asarray(desc, np.float64)
         if g.ids:
             if len(g.ids) == 1:  # the group's first member waited for a second one to be looked at
-                g.desc[0] = descriptor(self._mesh(g.ids[0])[0])
-            d = descriptor(self._mesh(item)[0])
+                g.desc[0] = self._descriptor(g.ids[0])
+            d = self._descriptor(item)
             close = np.flatnonzero(np.abs(g.desc[:len(g.ids)] - d).max(1) <= self.tolerance)
             for pos in close:  # input order
                 other = g.ids[pos]
@@ -107,6 +113,10 @@ class NearDuplicateIndex:
             g.append(item, None)
         self._result[item] = result
         return result
+
+    def _descriptor(self, item) -> np.ndarray:
+        d = self._desc.pop(item, None)
+        return descriptor(self._mesh(item)[0]) if d is None else d
 
     def _mesh(self, item):
         mesh = self._meshes.pop(item, None)

@@ -16,6 +16,7 @@ import csv
 import json
 import os
 from dataclasses import dataclass
+from typing import Iterator
 
 from pipeline.format.ids import derive_asset_id
 from pipeline.io.load import MESH_EXTENSIONS
@@ -70,25 +71,33 @@ def expand_inputs(inputs: list[str], input_format: str | None = None) -> list[As
 
     An Objaverse 1.0 root or Objaverse-XL metadata Parquet is detected (``pipeline.io.objaverse``);
     ``input_format`` ('objaverse' / 'objaverse-xl') reads every input that way instead."""
+    return list(iter_inputs(inputs, input_format))
+
+
+def iter_inputs(inputs: list[str], input_format: str | None = None) -> Iterator[AssetRef]:
+    """``expand_inputs`` one asset at a time (a manifest is read as it is consumed; its errors are
+    raised when reached)."""
     from pipeline.io import objaverse
 
-    rows: list[dict] = []
+    index = 0
     for item in inputs:
         layout = input_format or objaverse.detect(item)
         if layout:
             try:
-                rows.extend(objaverse.read(item, layout))
+                rows = objaverse.read(item, layout)
             except objaverse.ObjaverseError as err:
                 raise InputError(str(err)) from None
         elif os.path.isdir(item):
-            rows.extend({"path": p} for p in _walk_meshes(item))
+            rows = ({"path": p} for p in _walk_meshes(item))
         elif item.lower().endswith(MANIFEST_EXTENSIONS) and os.path.isfile(item):
-            rows.extend(read_manifest(item))
+            rows = iter_manifest(item)
         elif os.path.exists(item):
-            rows.append({"path": item})
+            rows = [{"path": item}]
         else:
             raise InputError(f"input {item!r} does not exist (expected a mesh file, a folder or a manifest)")
-    return [_to_ref(i, row) for i, row in enumerate(rows)]
+        for row in rows:
+            yield _to_ref(index, row)
+            index += 1
 
 
 def _walk_meshes(folder: str) -> list[str]:
@@ -105,25 +114,25 @@ def read_manifest(path: str) -> list[dict]:
     Raises InputError naming the file and the line (row) of the first problem: not UTF-8, not a
     table of rows, an unknown column, a row without a path, a uid over 1024 characters or not valid Unicode.
     """
+    return list(iter_manifest(path))
+
+
+def iter_manifest(path: str) -> Iterator[dict]:
+    """``read_manifest`` one row at a time (its errors raised when reached)."""
     base = os.path.dirname(os.path.abspath(path))
     lower = path.lower()
+    reader = _read_jsonl if lower.endswith(".jsonl") else _read_csv if lower.endswith(".csv") else _read_parquet
+    n = 0
     try:
-        if lower.endswith(".jsonl"):
-            rows = _read_jsonl(path)
-        elif lower.endswith(".csv"):
-            rows = _read_csv(path)
-        else:
-            rows = _read_parquet(path)
+        for line, row in reader(path):
+            n += 1
+            yield _check_row(path, line, row, base)
     except UnicodeDecodeError as err:
         raise InputError(f"manifest {path}: not UTF-8 text (byte {err.start}: {err.reason})") from None
     except OSError as err:
         raise InputError(f"manifest {path}: cannot read ({err.strerror or err})") from None
-    if not rows:
+    if not n:
         raise InputError(f"manifest {path}: no rows (an empty manifest names no asset)")
-    out = []
-    for line, row in rows:
-        out.append(_check_row(path, line, row, base))
-    return out
 
 
 def _check_row(path: str, line: int, row: dict, base: str) -> dict:
@@ -147,8 +156,7 @@ def _check_row(path: str, line: int, row: dict, base: str) -> dict:
     return clean
 
 
-def _read_jsonl(path: str) -> list[tuple[int, dict]]:
-    rows = []
+def _read_jsonl(path: str) -> Iterator[tuple[int, dict]]:
     with open(path, encoding="utf-8") as fh:
         for n, line in enumerate(fh, 1):
             if not line.strip():
@@ -160,33 +168,34 @@ def _read_jsonl(path: str) -> list[tuple[int, dict]]:
             if not isinstance(row, dict):
                 raise InputError(f"manifest {path} line {n}: expected a JSON object with a 'path', "
                                  f"got {type(row).__name__}")
-            rows.append((n, row))
-    return rows
+            yield n, row
 
 
-def _read_csv(path: str) -> list[tuple[int, dict]]:
-    rows = []
+def _read_csv(path: str) -> Iterator[tuple[int, dict]]:
     with open(path, newline="", encoding="utf-8") as fh:
         reader = csv.DictReader(fh)
         try:
             for row in reader:
                 if None in row:
                     raise InputError(f"manifest {path} line {reader.line_num}: more fields than the header has columns")
-                rows.append((reader.line_num, row))
+                yield reader.line_num, row
         except csv.Error as err:
             raise InputError(f"manifest {path} line {reader.line_num}: malformed CSV ({err})") from None
-    return rows
 
 
-def _read_parquet(path: str) -> list[tuple[int, dict]]:
+def _read_parquet(path: str) -> Iterator[tuple[int, dict]]:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
     try:
-        table = pq.read_table(path)
+        batches = pq.ParquetFile(path).iter_batches(batch_size=65536)
+        n = 0
+        for batch in batches:
+            for row in batch.to_pylist():
+                n += 1
+                yield n, row
     except (pa.ArrowException, ValueError) as err:
         raise InputError(f"manifest {path}: not a readable Parquet table ({err})") from None
-    return [(i + 1, row) for i, row in enumerate(table.to_pylist())]
 
 
 def _to_ref(index: int, row: dict) -> AssetRef:

@@ -22,13 +22,16 @@ import json
 import os
 import time
 from collections import Counter
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 from tqdm import tqdm
 
 from pipeline.errors import AssetStatus, reason_pattern
-from pipeline.eval.fidelity import FIDELITY_VERSION
+from pipeline.eval.fidelity import FIDELITY_RULES, FIDELITY_VERSION
 from pipeline.format import layout
 from pipeline.format import schema as fmt
 from pipeline.format.codec import SampleConfig, warm_up
@@ -36,22 +39,18 @@ from pipeline.format.ids import derive_asset_id
 from pipeline.format.layout import file_digest
 from pipeline.format.manifest import manifest_json, write_manifest
 from pipeline.format.storage import Store, open_output
-from pipeline.geometry.neardup import NearDuplicateIndex
-from pipeline.io.inputs import AssetRef, expand_inputs
+from pipeline.geometry.neardup import NearDuplicateIndex, descriptor
+from pipeline.io.inputs import AssetRef
 from pipeline.io.remote import is_url, url_stamp, url_stamps
-from pipeline.run.curate import (
-    CurationConfig,
-    apply_fidelity_filters,
-    is_near_duplicate_candidate,
-    licence_rule,
-    mark_near_duplicates,
-    near_duplicate_group,
-)
+from pipeline.run import decide
+from pipeline.run.curate import CurationConfig, licence_rule
+from pipeline.run.entries import source_hash
 from pipeline.run.executors import LocalExecutor, TaskDied
 from pipeline.run.guard import run_guarded
-from pipeline.run.normalize import NormalizeConfig, mark_duplicates, normalize_asset, preload
+from pipeline.run.normalize import NormalizeConfig, normalize_asset, preload
 from pipeline.run.outdir import prepare_out_dir, remove_unlisted
-from pipeline.run.records import INPUT_FIELDS, AssetRecord, from_input, with_columns
+from pipeline.run.records import INPUT_FIELDS, SAMPLE_FIELDS
+from pipeline.run.table import InputTable
 from pipeline.run.workdir import (
     Location,
     LogEntry,
@@ -123,6 +122,7 @@ def normalize_task(batch: list[AssetRef], stage: StageDir, config: NormalizeConf
         record, mesh = normalize_asset(ref, config)
         stored = {k: v for k, v in record.items() if k not in INPUT_FIELDS or k == "asset_id"}
         if mesh is not None:
+            stored["extents"] = descriptor(np.asarray(mesh.vertices, "<f4")).tolist()  # as stored (float32)
             entries.append(LogEntry(ref.work_key, stored, row=len(rows), source=stamp))
             rows.append(fmt.mesh_row(record["asset_id"], mesh.vertices, mesh.faces, mesh.center, mesh.scale))
         else:
@@ -181,7 +181,8 @@ def sample_task(batch: list[tuple[str, Location]], meshes: StageDir, stage: Stag
 
 
 def pack_task(job: dict) -> dict:
-    """Worker side: concatenate committed rows of ``job["stage"]`` into one file (a :func:`_pack_jobs` job).
+    """Worker side: concatenate committed rows of ``job["stage"]`` into one file (a :func:`_pack_jobs` job:
+    its rows at ``pieces[piece_of[i]]``, row ``rows[i]``).
 
     Skipped only when the file the previous manifest lists has the same members, was made from the
     same stage folder (same config, code and library versions: ``stage``), was made from the same
@@ -195,22 +196,23 @@ def pack_task(job: dict) -> dict:
     """
     stage, row_group = job["stage"], job["row_group"]
     store, rel = job["store"], job["path"]
-    members = job["asset_ids"]
     content = job["content"]
     previous = job.get("previous")
-    if (previous and store.exists(rel) and previous.get("members") == _members_hash(members)
+    if (previous and store.exists(rel) and previous.get("members") == job["members"]
             and previous.get("stage") == stage.name and previous.get("content") == content
             and _unchanged(store, rel, previous.get("sha256"), job.get("version"))):
         return {**previous, "_version": store.version(rel)}
-    table = stage.read_rows(job["locations"]).replace_schema_metadata(stage.schema.metadata)
+    rows = [None if r < 0 else r for r in job["rows"].tolist()]
+    locations = [Location(job["pieces"][p], r) for p, r in zip(job["piece_of"].tolist(), rows)]
+    table = stage.read_rows(locations).replace_schema_metadata(stage.schema.metadata)
     with store.staged(rel) as path:  # on a store: a local file, its figures taken before it is uploaded
         fmt.write_table_atomic(table, path, row_group_size=row_group)
         meta = pq.ParquetFile(path).metadata
         written = {"bytes": os.path.getsize(path), "sha256": file_digest(path)}
     return {"path": rel, "rows": meta.num_rows, "row_groups": meta.num_row_groups,
-            **written, "members": _members_hash(members),
-            "first_asset": members[0], "last_asset": members[-1], "stage": stage.name, "content": content,
-            "_version": store.version(rel)}
+            **written, "members": job["members"],
+            "first_asset": job["first_asset"], "last_asset": job["last_asset"], "stage": stage.name,
+            "content": content, "_version": store.version(rel)}
 
 
 def _unchanged(store: Store, rel: str, sha256: str | None, version: str | None) -> bool:
@@ -219,17 +221,19 @@ def _unchanged(store: Store, rel: str, sha256: str | None, version: str | None) 
     return (version is not None and store.version(rel) == version) or store.sha256(rel) == sha256
 
 
-def _members_hash(asset_ids: list[str]) -> str:
-    return hashlib.sha256("\n".join(asset_ids).encode()).hexdigest()[:16]
-
-
-def _content_hash(records: list[AssetRecord]) -> str:
-    """What a packed file's rows were computed from: each member's input bytes and cleaned geometry."""
-    text = "\n".join(f"{r.asset_id}\t{r.source_sha256}\t{r.geometry_hash}" for r in records)
-    return hashlib.sha256(text.encode("utf-8", "surrogatepass")).hexdigest()[:16]
-
-
 # --------------------------------------------------------------------------------------------- driver
+
+# the record fields the stage indexes keep in columns: what the driver decides with
+NORM_SUMMARY = pa.schema([*(fmt.ASSETS_SCHEMA.field(n) for n in ("asset_id", "geometry_hash", "n_faces", "n_vertices")),
+                          pa.field("extents", pa.list_(pa.float64()))])
+SAMPLE_SUMMARY = pa.schema([fmt.ASSETS_SCHEMA.field(n) for n in ("row_bytes", "n_points",
+                                                                  *(r.figure for r in FIDELITY_RULES))])
+# what a stage's record may hold: assets.parquet's columns (the normalize stage's without the input's),
+# and the normalize stage's near-duplicate descriptor (``DRIVER_FIELDS``: not written to assets.parquet)
+NORM_RECORD = pa.schema([*(f for f in fmt.ASSETS_SCHEMA if f.name not in INPUT_FIELDS or f.name == "asset_id"),
+                         pa.field("extents", pa.list_(pa.float64()))])
+SAMPLE_RECORD = pa.schema([f for f in fmt.ASSETS_SCHEMA if f.name in SAMPLE_FIELDS + ("status", "reason")])
+ASSEMBLE_ROWS = 65536  # assets.parquet is written this many rows (one row group) at a time
 
 
 def run(inputs: list[str], out_dir: str | Store, config: RunConfig, executor=None, *, retry_failed: bool = False,
@@ -240,75 +244,301 @@ def run(inputs: list[str], out_dir: str | Store, config: RunConfig, executor=Non
 
     Raises ``OutDirError`` (before any work) when ``out_dir`` holds files of unknown origin or the
     output of another stage, unless ``force``; ``InputError`` for unusable inputs.
+
+    The driver's per-asset state is columns (``table.InputTable``, the stages' ``entries`` indexes,
+    ``decide.Decisions``), and ``assets.parquet`` is written in row groups as the rows are assembled.
     """
     executor = executor or LocalExecutor()
     started = time.perf_counter()
-    refs = expand_inputs(inputs, input_format)
+    table = expand_inputs(inputs, input_format)
     out_dir = open_output(out_dir, storage_options)
     prepare_out_dir(out_dir, writes_shards=config.sample is not None, force=force)
-    distinct = list({r.work_key: r for r in reversed(refs)}.values())[::-1]
-    norm_stage = StageDir(out_dir, "normalize", config.normalize_key(), fmt.MESHES_SCHEMA)
+    norm_stage = StageDir(out_dir, "normalize", config.normalize_key(), fmt.MESHES_SCHEMA, summary=NORM_SUMMARY)
     norm_stage.load()
-
-    banned = {r.work_key: rule for r in distinct if (rule := licence_rule(r.license, config.curation))}
-    todo = normalize_todo(norm_stage, [r for r in distinct if r.work_key not in banned], retry_failed,
-                          config.normalize.storage_options)
+    first = table.first_rows()
+    rules, banned = licence_rules(table, config.curation)  # banned[row]: index into rules, -1: none
+    todo = normalize_todo_rows(norm_stage, table, first[banned[first] < 0], retry_failed,
+                               config.normalize.storage_options)
     ran = {"normalize tasks run": len(todo)}
-    sampled_early: set[str] = set()
     near = NearDuplicateIndex() if config.curation.near_duplicates else None
-    load_mesh = lambda key: fmt.decode_mesh_row(norm_stage.read_piece_row(norm_stage.location(key)))  # noqa: E731
-    if config.sample is not None:
-        sampled_early = _normalize_then_sample(executor, distinct, todo, banned, norm_stage, out_dir, config,
-                                               retry_failed, progress, near, load_mesh)
-    else:
-        run_stage(executor, normalize_task, todo, lambda r: r.work_key, norm_stage, (norm_stage, config.normalize),
-                   died_record, "normalize", progress,
-                   source_of=lambda r: input_stamp(r, config.normalize.storage_options))
+    sampled_early: set[str] = set()
+    if config.sample is not None and len(todo):
+        sampled_early = _normalize_then_sample(executor, table, first, banned, todo, norm_stage, out_dir, config,
+                                               retry_failed, progress, near)
+    elif len(todo):
+        run_stage(executor, normalize_task, table.refs(todo), lambda r: r.work_key, norm_stage,
+                  (norm_stage, config.normalize), died_record, "normalize", progress,
+                  source_of=lambda r: input_stamp(r, config.normalize.storage_options))
     norm_stage.commit()  # on a store: the log's last segment (locally every entry is in the log already)
-    records = [_input_record(ref, norm_stage, banned.get(ref.work_key)) for ref in refs]
-    work_key = [ref.work_key for ref in refs]  # work_key[r.input_index]: the committed work of record r
-    records = mark_duplicates(records)
-    if near is not None:
-        records = mark_near_duplicates(records, lambda r: load_mesh(work_key[r.input_index]), index=near)
-    ok = [r for r in records if r.status == AssetStatus.OK]
 
-    # both packs in one set of tasks: the meshes file(s) and the shards run side by side
-    packs = [("meshes", _pack_jobs(ok, norm_stage, out_dir, layout.MESH_FILE, lambda r: 12 * (r.n_vertices + r.n_faces),
-                                   config.shard_bytes, layout.MESH_ROW_GROUP, key=lambda r: work_key[r.input_index]))]
+    state = decide_inputs(table, norm_stage, rules, banned, near)
+    ok = state.dec.rows(decide.OK)
+    packs = [("meshes", _file_groups(state.sizes(ok, "mesh"), config.shard_bytes, layout.MESH_FILE, ok))]
+    sample_stage = None
     if config.sample is not None:
-        sample_stage, records, ran["sample tasks run"] = _run_sample(executor, records, work_key, norm_stage, out_dir,
-                                                                     config, retry_failed, progress, sampled_early)
-        sampled = [r for r in records if r.status == AssetStatus.OK]
-        packs.append(("shards", _pack_jobs(sampled, sample_stage, out_dir, layout.SHARD_FILE, lambda r: r.row_bytes,
-                                           config.shard_bytes, fmt.SHARD_ROW_GROUP, key=lambda r: r.asset_id)))
-    files = _run_packs(executor, packs, progress)
-    records = _with_file(records, ok, files["meshes"], "mesh_file")
-    if config.sample is not None:
-        records = _with_file(records, sampled, files["shards"], "shard_file")
-
-    _write_assets(out_dir, records)
-    manifest = _manifest(records, files, config)
+        sample_stage, ran["sample tasks run"] = _run_sample(executor, state, ok, norm_stage, out_dir, config,
+                                                            retry_failed, progress, sampled_early)
+        sampled = state.dec.rows(decide.OK)
+        packs.append(("shards", _file_groups(state.sizes(sampled, "shard"), config.shard_bytes, layout.SHARD_FILE,
+                                             sampled)))
+    writer = layout.AssetsWriter(out_dir)
+    try:
+        totals = assemble(state, table, norm_stage, sample_stage, packs, writer)
+        jobs = [("meshes", _pack_jobs(packs[0][1], totals["meshes"], state.norm_entries, norm_stage, out_dir,
+                                      layout.MESH_ROW_GROUP))]
+        if sample_stage is not None:
+            jobs.append(("shards", _pack_jobs(packs[1][1], totals["shards"], state.sample_entries, sample_stage,
+                                              out_dir, fmt.SHARD_ROW_GROUP)))
+        files = _run_packs(executor, jobs, progress)
+        writer.commit()
+    finally:
+        writer.close()
+    manifest = _manifest(totals, files, config)
     write_manifest(out_dir, manifest)
     _write_packed(out_dir, files)
     remove_unlisted(out_dir, files)
     wall = time.perf_counter() - started
-    summary = _summary(records, out_dir.url, files, wall, executor)
+    summary = _summary(totals, len(table), out_dir.url, files, wall, executor)
     summary.timing.update(ran)
     norm_stage.close()
-    if config.sample is not None:
+    if sample_stage is not None:
         sample_stage.close()
     out_dir.write_bytes(layout.RUN_INFO_FILE, json.dumps({"summary": summary.timing, "dashboard": executor.dashboard},
                                                          indent=2, sort_keys=True) + "\n")
     return summary
 
 
-def _input_record(ref: AssetRef, norm_stage: StageDir, banned: str | None) -> AssetRecord:
-    """An input's record: the normalize stage's committed one, or ``banned`` (a licence rule) as its
-    reason when the rule kept the asset from being read at all."""
-    if not banned:
-        return from_input(ref, norm_stage.record(ref.work_key))
-    return from_input(ref, {"status": AssetStatus.FILTERED, "reason": banned,  # never read: no byte hash
-                            "asset_id": derive_asset_id(ref.asset_id, path=ref.path)})
+def expand_inputs(inputs: list[str], input_format: str | None = None) -> InputTable:
+    """The run's inputs as columns (``table.InputTable``), read as they stream in."""
+    return InputTable.expand(inputs, input_format)
+
+
+def licence_rules(table: InputTable, curation: CurationConfig) -> tuple[list[str], np.ndarray]:
+    """(the distinct licence-rule reasons, per row the index of its reason or -1). A repeated input
+    takes the rule of its first row's licence (its work is the first row's)."""
+    n = len(table)
+    banned = np.full(n, -1, np.int64)
+    if curation.licenses is None or not n:
+        return [], banned
+    licence = pc.dictionary_encode(table.column("license"))
+    reasons = [licence_rule(text, curation) for text in licence.dictionary.to_pylist()]
+    rules = sorted({r for r in reasons if r})
+    index = np.array([rules.index(r) if r else -1 for r in reasons], np.int64)
+    per_row = index[licence.indices.to_numpy(zero_copy_only=False)]
+    codes = table.key_codes()
+    first = table.first_rows()
+    of_code = np.empty(len(first), np.int64)
+    of_code[codes[first]] = per_row[first]
+    return rules, of_code[codes]
+
+
+def normalize_todo_rows(stage: StageDir, table: InputTable, rows: np.ndarray, retry_failed: bool,
+                        storage_options: dict | None = None) -> np.ndarray:
+    """The rows (of ``rows``: first rows of their work keys) whose input to normalize: not committed
+    (or failed, with ``retry_failed``), or committed from another file than the one it names now
+    (``_same_input``). Commits the refreshed stamp of each input found unchanged by its bytes."""
+    entries = stage.entries
+    keys = table.column("work_key").take(pa.array(rows, pa.int64()))
+    at = entries.lookup(keys)
+    status = entries.column("status")
+    needs = at < 0
+    if retry_failed and entries.status_code(AssetStatus.FAILED) >= 0:
+        needs |= (at >= 0) & (status[np.maximum(at, 0)] == entries.status_code(AssetStatus.FAILED))
+    check, check_at = rows[~needs], at[~needs]
+    sources = entries.column("source")
+    changed, refreshed = [], []
+    for start in range(0, len(check), ASSEMBLE_ROWS):
+        part, part_at = check[start:start + ASSEMBLE_ROWS], check_at[start:start + ASSEMBLE_ROWS]
+        take = pa.array(part, pa.int64())
+        paths = table.column("path").take(take).to_pylist()
+        uids = table.column("uid").take(take).to_pylist()
+        urls = [(j, p) for j, p in enumerate(paths) if is_url(p)]
+        stamps = url_stamps([p for _, p in urls], storage_options)
+        for (j, _), stamp in zip(urls, stamps):
+            if source_hash(stamp) != sources[part_at[j]]:
+                changed.append(part[j])
+        for j, (row, path, uid) in enumerate(zip(part.tolist(), paths, uids)):
+            if not uid or is_url(path):
+                continue
+            path = table.odd[row].path if row in table.odd else path
+            stamp = file_stamp(path)
+            if source_hash(stamp) != sources[part_at[j]] and \
+                    not _same_file(stage, table.ref(row), int(part_at[j]), stamp, refreshed):
+                changed.append(row)
+    stage.append(refreshed)
+    return np.sort(np.concatenate([rows[needs], np.asarray(changed, np.int64)])).astype(np.int64)
+
+
+@dataclass
+class InputState:
+    """The driver's columns over every input row: the committed entry of each stage (``-1``: none),
+    the asset ids, the decisions so far, and the stage indexes they point into."""
+
+    dec: decide.Decisions
+    asset_id: pa.Array
+    norm: object  # the normalize stage's ``Entries``
+    norm_entries: np.ndarray
+    sample: object = None
+    sample_entries: np.ndarray | None = None
+
+    def sizes(self, rows: np.ndarray, kind: str) -> np.ndarray:
+        """The bytes each of ``rows`` adds to a packed file: 12 per vertex and face of its mesh, or
+        its shard row's ``row_bytes``."""
+        if kind == "mesh":
+            at = pa.array(self.norm_entries[rows], pa.int64())
+            counts = [pc.fill_null(self.norm.column(c).take(at), 0).to_numpy(zero_copy_only=False)
+                      for c in ("n_vertices", "n_faces")]
+            return 12 * (counts[0] + counts[1])
+        at = pa.array(self.sample_entries[rows], pa.int64())
+        return pc.fill_null(self.sample.column("row_bytes").take(at), 0).to_numpy(zero_copy_only=False)
+
+
+def decide_inputs(table: InputTable, norm_stage: StageDir, rules: list[str], banned: np.ndarray,
+                  near: NearDuplicateIndex | None) -> InputState:
+    """Every row's status after the normalize stage and the duplicate rules: its committed record's,
+    'filtered' for a licence rule (never read), 'duplicate' by asset id, geometry or near-duplicate."""
+    entries = norm_stage.entries
+    at = entries.lookup(table.column("work_key"))
+    at[banned >= 0] = -1
+    missing = np.flatnonzero((at < 0) & (banned < 0))
+    if len(missing):
+        raise RuntimeError(f"{len(missing)} inputs have no committed normalize entry (row {missing[0]})")
+    status_code = np.array([decide.code(s) for s in entries.statuses] or [0], np.int8)
+    status = status_code[entries.column("status")[np.maximum(at, 0)]] if len(at) else np.zeros(0, np.int8)
+    dec = decide.Decisions(status.astype(np.int8))
+    safe = pa.array(np.maximum(at, 0), pa.int64())
+    asset_id = entries.column("asset_id").take(safe) if len(at) else pa.array([], pa.string())
+    banned_rows = np.flatnonzero(banned >= 0)
+    if len(banned_rows):
+        dec.status[banned_rows] = decide.FILTERED
+        refs = table.refs(banned_rows)
+        ids = [derive_asset_id(ref.asset_id, path=ref.path) for ref in refs]  # never read: no byte hash
+        for row, rule in zip(banned_rows.tolist(), banned[banned_rows].tolist()):
+            dec.reason[row] = rules[rule]
+        mask = np.zeros(len(at), bool)
+        mask[banned_rows] = True
+        asset_id = pc.replace_with_mask(asset_id, pa.array(mask), pa.array(ids, pa.string()))
+    asset_id = pc.fill_null(asset_id, "")
+    geometry = entries.column("geometry_hash").take(safe) if len(at) else pa.array([], pa.string())
+    decide.mark_duplicates(dec, asset_id, geometry, table.column("source"))
+    if near is not None:
+        n_faces = pc.fill_null(entries.column("n_faces").take(safe), -1).to_numpy(zero_copy_only=False) \
+            if len(at) else np.zeros(0, np.int64)
+        extents = _extents(entries.column("extents").take(safe) if len(at) else pa.array([], pa.list_(pa.float64())))
+        load = lambda row: fmt.decode_mesh_row(norm_stage.read_piece_row(entries.location_of(int(at[row]))))  # noqa: E731
+        decide.mark_near_duplicates(dec, asset_id, table.column("source"), n_faces, extents, load, near)
+    return InputState(dec=dec, asset_id=asset_id, norm=entries, norm_entries=at)
+
+
+def _extents(values: pa.Array) -> np.ndarray:
+    """(N, 3) descriptors of a list column, NaN where a row has none of three values."""
+    out = np.full((len(values), 3), np.nan)
+    if not len(values):
+        return out
+    good = pc.and_(pc.is_valid(values), pc.equal(pc.list_value_length(values), 3))
+    good = pc.fill_null(good, False).to_numpy(zero_copy_only=False)
+    if good.any():
+        flat = pc.list_flatten(values.filter(pa.array(good))).to_numpy(zero_copy_only=False)
+        out[good] = np.asarray(flat, np.float64).reshape(-1, 3)
+    return out
+
+
+def _normalize_then_sample(executor, table: InputTable, first: np.ndarray, banned: np.ndarray, todo: np.ndarray,
+                           norm_stage, out_dir, config: RunConfig, retry_failed, progress,
+                           near: NearDuplicateIndex | None = None) -> set[str]:
+    """Normalize the rows ``todo`` and sample each asset as soon as its status is final, on one task queue.
+
+    An asset's duplicate status (exact, and near with ``near``) depends only on the assets before it
+    in input order, so once every earlier input is normalized it is known: the asset is queued for
+    sampling then, while later assets still normalize (no barrier between the stages, no worker idle
+    at the tail of normalize). Returns the asset ids sampled here; the sample phase does the rest
+    (those whose sampling died in a batch, and with ``--retry-failed`` nothing else).
+    """
+    from collections import deque
+
+    from pipeline.geometry.neardup import group_key
+
+    sample_stage = StageDir(out_dir, "sample", config.sample_key(), fmt.SHARD_SCHEMA, upstream=norm_stage,
+                            summary=SAMPLE_SUMMARY)
+    sample_stage.load()
+    refs = table.refs(todo)
+    size = batch_size(len(refs), getattr(executor, "n_workers", 1))
+    jobs = deque(("normalize", refs[i:i + size]) for i in range(0, len(refs), size))
+    entries = norm_stage.entries
+    committed = entries.lookup(table.column("work_key").take(pa.array(first, pa.int64())))
+    pending = set(todo.tolist())  # committed work of a pending row, if any, is being redone
+    fresh: dict[int, LogEntry] = {}  # row -> its entry committed by this run, until decided
+    state = {"prefix": 0}
+    seen_ids, seen_geometry, sampled = set(), set(), set()
+
+    def known(i: int) -> tuple:
+        row = int(first[i])
+        if row in fresh:
+            e = fresh.pop(row)
+            r = e.record
+            return r.get("asset_id"), r.get("status"), r.get("geometry_hash"), r.get("n_faces"), r.get("extents"), \
+                e.location
+        at = int(committed[i])
+        return (entries.value_of("asset_id", at), entries.status_of(at), entries.value_of("geometry_hash", at),
+                entries.value_of("n_faces", at), entries.value_of("extents", at), entries.location_of(at))
+
+    def load(location):
+        return lambda: fmt.decode_mesh_row(norm_stage.read_piece_row(location))
+
+    def advance() -> None:
+        while state["prefix"] < len(first):
+            i = state["prefix"]
+            row = int(first[i])
+            if banned[row] < 0 and row in pending:
+                return
+            state["prefix"] += 1
+            if banned[row] >= 0:
+                continue
+            aid, status, geometry, n_faces, extents, location = known(i)
+            if aid in seen_ids:
+                continue
+            seen_ids.add(aid)
+            if status != AssetStatus.OK or not geometry or geometry in seen_geometry:
+                continue
+            seen_geometry.add(geometry)
+            if near is not None and n_faces and \
+                    near.add(aid, group_key(n_faces), load(location), desc=extents) is not None:
+                continue
+            if aid not in sampled and _needs_sample(sample_stage, aid, location, retry_failed):
+                sampled.add(aid)
+                jobs.append(("sample", [(aid, location)]))
+
+    advance()
+    norm_args = (norm_stage, config.normalize)
+    sample_args = (norm_stage, sample_stage, config.sample, config.normalize)
+    total = len(refs)
+    with tqdm(total=total, desc="normalize + sample", unit="task", dynamic_ncols=True, disable=not progress) as bar:
+        for job, result in executor.map_dynamic(stage_job, lambda: jobs.popleft() if jobs else None, norm_args,
+                                                sample_args, key=lambda j: j[0][0] + name_hash(repr(j[1]))):
+            kind, batch = job
+            stage = norm_stage if kind == "normalize" else sample_stage
+            if not isinstance(result, TaskDied):
+                entries_done = result
+            elif len(batch) > 1:
+                jobs.extend((kind, [item]) for item in batch)
+                continue
+            elif kind == "normalize":
+                entries_done = [LogEntry(batch[0].work_key, died_record(batch[0], result.reason),
+                                         source=input_stamp(batch[0], config.normalize.storage_options))]
+            else:
+                entries_done = [LogEntry(batch[0][0], _sample_died(batch[0], result.reason), source=batch[0][1])]
+            stage.append(entries_done)
+            if kind == "normalize":
+                row_of = {r.work_key: r.input_index for r in batch}
+                fresh.update((row_of[e.key], e) for e in entries_done)
+                pending.difference_update(r.input_index for r in batch)
+                bar.update(len(batch))
+                advance()
+            else:
+                bar.total = total = total + 1
+                bar.update(1)
+    sample_stage.close()
+    return sampled
 
 
 def _needs_run(stage: StageDir, key: str, retry_failed: bool) -> bool:
@@ -339,27 +569,35 @@ def _same_input(stage: StageDir, ref: AssetRef, refreshed: list[LogEntry], stamp
 
     A uid-less input's work key is its path, size and modification time: other bytes, another key.
     A uid's committed entry records the file's ``file_stamp`` when it was read: an equal stamp is the
-    same file; another size is another file; another path or modification time at the same size is
-    decided by the sha256 of the bytes against the record's ``source_sha256`` (a copy is the same
-    file: the entry, with the new stamp, goes to ``refreshed``). An entry that records no stamp is
-    decided by the sha256 alone; one without either (a file that was never read) is redone.
-    An input named by URL (uid or not) is the same object exactly when its stamp (``stamps``, by URL)
-    is the recorded one: the driver never reads it to compare bytes.
+    same file; otherwise ``_same_file`` decides. An input named by URL (uid or not) is the same
+    object exactly when its stamp (``stamps``, by URL) is the recorded one: the driver never reads
+    it to compare bytes.
     """
     if is_url(ref.path):
         return stage.source(ref.work_key) == stamps[ref.path]
     if not ref.uid:
         return True
-    recorded, stamp = stage.source(ref.work_key), file_stamp(ref.path)
-    if recorded == stamp:
+    stamp = file_stamp(ref.path)
+    if stage.source(ref.work_key) == stamp:
         return True
+    return _same_file(stage, ref, stage.entries.find(ref.work_key), stamp, refreshed)
+
+
+def _same_file(stage: StageDir, ref: AssetRef, entry: int, stamp: tuple, refreshed: list[LogEntry]) -> bool:
+    """Whether the file of ``ref`` (a uid's local file, stamped ``stamp`` now, not as recorded with
+    its committed ``entry``) holds the bytes that entry was made from: another size is another file;
+    another path or modification time at the same size is decided by the sha256 of the bytes against
+    the record's ``source_sha256`` (a copy is the same file: the entry, with the new stamp, goes to
+    ``refreshed``). An entry that records no stamp is decided by the sha256 alone; one without
+    either (a file that was never read) is redone."""
+    recorded = stage.source_at(entry)
     if recorded is not None and (len(recorded) != 3 or len(stamp) != 3 or recorded[1] != stamp[1]):
         return False
-    record = stage.record(ref.work_key)
+    record = stage.record_at(entry)
     sha = record.get("source_sha256")
     if not sha or len(stamp) != 3 or _digest_or_none(ref.path) != sha:
         return False
-    refreshed.append(LogEntry(ref.work_key, record, *stage.location(ref.work_key), source=stamp))
+    refreshed.append(LogEntry(ref.work_key, record, *stage.entries.location_of(entry), source=stamp))
     return True
 
 
@@ -405,81 +643,6 @@ def stage_job(job: tuple, norm_args: tuple, sample_args: tuple) -> list[LogEntry
     return normalize_task(job[1], *norm_args) if job[0] == "normalize" else sample_task(job[1], *sample_args)
 
 
-def _normalize_then_sample(executor, distinct, todo, banned, norm_stage, out_dir, config: RunConfig, retry_failed,
-                           progress, near: NearDuplicateIndex | None = None, load_mesh=None) -> set[str]:
-    """Normalize ``todo`` and sample each asset as soon as its status is final, on one task queue.
-
-    An asset's duplicate status (exact, and near with ``near``: ``load_mesh(work key)`` gives its
-    normalized mesh) depends only on the assets before it in input order, so once every earlier
-    input is normalized it is known: the asset is queued for sampling then, while later assets
-    still normalize (no barrier between the stages, no worker idle at the tail of normalize).
-    Returns the asset ids sampled here; the sample phase does the rest (those whose sampling died
-    in a batch, and with ``--retry-failed`` nothing else).
-    """
-    from collections import deque
-
-    sample_stage = StageDir(out_dir, "sample", config.sample_key(), fmt.SHARD_SCHEMA, upstream=norm_stage)
-    sample_stage.load()
-    size = batch_size(len(todo), getattr(executor, "n_workers", 1))
-    jobs = deque(("normalize", todo[i:i + size]) for i in range(0, len(todo), size))
-    state = {"prefix": 0}
-    seen_ids, seen_geometry, sampled = set(), set(), set()
-    pending = {r.work_key for r in todo}  # committed work of a pending key, if any, is being redone
-
-    def advance() -> None:
-        while state["prefix"] < len(distinct):
-            ref = distinct[state["prefix"]]
-            key = ref.work_key
-            if key not in banned and key in pending:
-                return
-            state["prefix"] += 1
-            if key in banned:
-                continue
-            rec = from_input(ref, norm_stage.record(key))
-            aid, geometry = rec.asset_id, rec.geometry_hash
-            if aid in seen_ids:
-                continue
-            seen_ids.add(aid)
-            if rec.status != AssetStatus.OK or not geometry or geometry in seen_geometry:
-                continue
-            seen_geometry.add(geometry)
-            if near is not None and is_near_duplicate_candidate(rec) and \
-                    near.add(aid, near_duplicate_group(rec), lambda key=key: load_mesh(key)) is not None:
-                continue
-            if aid not in sampled and _needs_sample(sample_stage, aid, norm_stage.location(key), retry_failed):
-                sampled.add(aid)
-                jobs.append(("sample", [(aid, norm_stage.location(key))]))
-
-    advance()
-    norm_args = (norm_stage, config.normalize)
-    sample_args = (norm_stage, sample_stage, config.sample, config.normalize)
-    total = len(todo)
-    with tqdm(total=total, desc="normalize + sample", unit="task", dynamic_ncols=True, disable=not progress) as bar:
-        for job, result in executor.map_dynamic(stage_job, lambda: jobs.popleft() if jobs else None, norm_args,
-                                                sample_args, key=lambda j: j[0][0] + name_hash(repr(j[1]))):
-            kind, batch = job
-            stage = norm_stage if kind == "normalize" else sample_stage
-            if not isinstance(result, TaskDied):
-                stage.append(result)
-            elif len(batch) > 1:
-                jobs.extend((kind, [item]) for item in batch)
-                continue
-            elif kind == "normalize":
-                stage.append([LogEntry(batch[0].work_key, died_record(batch[0], result.reason),
-                                       source=input_stamp(batch[0], config.normalize.storage_options))])
-            else:
-                stage.append([LogEntry(batch[0][0], _sample_died(batch[0], result.reason), source=batch[0][1])])
-            if kind == "normalize":
-                pending.difference_update(r.work_key for r in batch)
-                bar.update(len(batch))
-                advance()
-            else:
-                bar.total = total = total + 1
-                bar.update(1)
-    sample_stage.close()
-    return sampled
-
-
 def died_record(ref: AssetRef, reason: str) -> dict:
     """The record of an input whose normalize task killed its worker."""
     from pipeline.run.normalize import _digest
@@ -504,41 +667,6 @@ def _needs_sample(stage: StageDir, asset_id: str, mesh_at: Location, retry_faile
     """Whether to sample ``asset_id`` from its normalized mesh at ``mesh_at``: not committed, failed
     (with ``retry_failed``), or committed from another normalized mesh (its input was redone)."""
     return _needs_run(stage, asset_id, retry_failed) or stage.source(asset_id) != tuple(mesh_at)
-
-
-def _run_sample(executor, records: list[AssetRecord], work_key: list[str], norm_stage, out_dir, config: RunConfig,
-                retry_failed, progress,
-                sampled_early: set[str] = frozenset()) -> tuple[StageDir, list[AssetRecord], int]:
-    """Sample the ok assets not sampled yet. Returns (the sample stage, the records with the sample
-    stage's columns and the fidelity filters applied, how many were sampled in all)."""
-    stage = StageDir(out_dir, "sample", config.sample_key(), fmt.SHARD_SCHEMA, upstream=norm_stage)
-    stage.load()
-    ok = [r for r in records if r.status == AssetStatus.OK]
-    located = [(r.asset_id, norm_stage.location(work_key[r.input_index])) for r in ok]
-    todo = [(aid, at) for aid, at in located
-            if aid not in sampled_early and _needs_sample(stage, aid, at, retry_failed)]
-    run_stage(executor, sample_task, todo, lambda item: item[0], stage,
-               (norm_stage, stage, config.sample, config.normalize), _sample_died, "sample", progress,
-               source_of=lambda item: item[1])
-    stage.commit()
-    records = [_with_sample(r, stage.record(r.asset_id)) if r.status == AssetStatus.OK else r for r in records]
-    return stage, apply_fidelity_filters(records, config.curation), len(todo) + len(sampled_early)
-
-
-def _with_sample(record: AssetRecord, sample: dict) -> AssetRecord:
-    """``record`` with the sample stage's committed columns; failed, with its reason, when sampling failed."""
-    columns = {k: v for k, v in sample.items() if k not in ("status", "reason")}
-    if sample["status"] == AssetStatus.FAILED:
-        columns.update(status=AssetStatus.FAILED, reason=sample["reason"])
-    return with_columns(record, columns)
-
-
-def _with_file(records: list[AssetRecord], members: list[AssetRecord], files: list[dict],
-               column: str) -> list[AssetRecord]:
-    """The records with ``column`` naming the packed file that holds each of ``members``."""
-    file_of = {a: f["path"] for f in files for a in f.pop("_asset_ids")}
-    packed = {r.input_index for r in members}
-    return [replace(r, **{column: file_of[r.asset_id]}) if r.input_index in packed else r for r in records]
 
 
 def _tasks(executor, fn, items, *args, key, desc: str, progress: bool, unit: str = "asset", size=lambda item: 1):
@@ -573,35 +701,205 @@ def pack_groups(sizes: list[int], target: int) -> list[range]:
     return groups
 
 
-def _pack_jobs(records, stage, out_dir, name_format, size_of, target, row_group, key) -> list[dict]:
-    """The pack tasks of one stage: the records (in input order) cut into files of about ``target``
-    bytes (``pack_groups``), each job naming its file, members and piece locations."""
-    records = sorted(records, key=lambda r: r.input_index)
-    folder = name_format.split("/", 1)[0]
+def _run_sample(executor, state: InputState, ok: np.ndarray, norm_stage: StageDir, out_dir, config: RunConfig,
+                retry_failed, progress, sampled_early: set[str] = frozenset()) -> tuple[StageDir, int]:
+    """Sample the ok rows not sampled yet; then fold the sample stage into ``state``: its entry per
+    row, a failed sampling as the row's failure, the fidelity thresholds. Returns (the sample stage,
+    how many assets were sampled in all)."""
+    stage = StageDir(out_dir, "sample", config.sample_key(), fmt.SHARD_SCHEMA, upstream=norm_stage,
+                     summary=SAMPLE_SUMMARY)
+    stage.load()
+    ids = state.asset_id.take(pa.array(ok, pa.int64()))
+    mesh_at = state.norm_entries[ok]
+    todo = []
+    for start in range(0, len(ok), ASSEMBLE_ROWS):
+        part = slice(start, start + ASSEMBLE_ROWS)
+        part_ids = ids[part]
+        at = stage.entries.lookup(part_ids)
+        status, sources = stage.entries.column("status"), stage.entries.column("source")
+        failed = stage.entries.status_code(AssetStatus.FAILED)
+        for aid, e, m in zip(part_ids.to_pylist(), at.tolist(), mesh_at[part].tolist()):
+            location = state.norm.location_of(m)
+            if aid in sampled_early:
+                continue
+            if e < 0 or (retry_failed and status[e] == failed) or sources[e] != source_hash(location):
+                todo.append((aid, location))
+    run_stage(executor, sample_task, todo, lambda item: item[0], stage,
+              (norm_stage, stage, config.sample, config.normalize), _sample_died, "sample", progress,
+              source_of=lambda item: item[1])
+    stage.commit()
+    entries = stage.entries
+    at = entries.lookup(ids)
+    if len(ok) and (at < 0).any():
+        raise RuntimeError(f"{int((at < 0).sum())} ok assets have no committed sample entry")
+    per_row = np.full(len(state.dec.status), -1, np.int64)
+    per_row[ok] = at
+    state.sample, state.sample_entries = entries, per_row
+    failed_code = entries.status_code(AssetStatus.FAILED)
+    failed = ok[entries.column("status")[at] == failed_code] if failed_code >= 0 and len(ok) else ok[:0]
+    for row in failed.tolist():
+        state.dec.reason[row] = stage.record_at(int(per_row[row])).get("reason", "")
+    state.dec.status[failed] = decide.FAILED
+    safe = pa.array(np.maximum(per_row, 0), pa.int64())
+    figures = {}
+    for rule in FIDELITY_RULES:
+        values = entries.column(rule.figure).take(safe) if len(per_row) else pa.array([], pa.float64())
+        values = pc.fill_null(values.cast(pa.float64()), float("nan")).to_numpy(zero_copy_only=False)
+        figures[rule.figure] = np.where(per_row >= 0, values, np.nan)
+    decide.apply_fidelity_filters(state.dec, figures, config.curation)
+    return stage, len(todo) + len(sampled_early)
+
+
+def _file_groups(sizes: np.ndarray, target: int, name_format: str, rows: np.ndarray) -> list[tuple[str, np.ndarray]]:
+    """The packed files of one folder: (path, the rows it holds, in input order), cut from ``rows``
+    by ``pack_groups`` at about ``target`` bytes."""
+    return [(name_format.format(n), rows[g.start:g.stop])
+            for n, g in enumerate(pack_groups(np.asarray(sizes).tolist(), target))]
+
+
+def assemble(state: InputState, table: InputTable, norm_stage: StageDir, sample_stage: StageDir | None,
+             packs: list[tuple[str, list]], writer) -> dict:
+    """Write ``assets.parquet``'s rows with ``writer`` (``ASSEMBLE_ROWS`` at a time: the input's
+    columns, the stages' committed records, the decisions, the packed file of each row), and
+    return what the manifest and the summary need: counts by status, failure reasons, compute
+    seconds, points, and per packed file its members' hash, content hash, first and last asset."""
+    dec, n = state.dec, len(state.dec.status)
+    file_of = {folder: np.full(n, -1, np.int64) for folder, _ in packs}
+    for folder, groups in packs:
+        for k, (_, rows) in enumerate(groups):
+            file_of[folder][rows] = k
+    names = {folder: [path for path, _ in groups] for folder, groups in packs}
+    hashes = {folder: [_FileHash() for _ in groups] for folder, groups in packs}
+    decided = {name: np.array(sorted(values), np.int64) for name, values in
+               (("reason", dec.reason), ("duplicate_of", dec.duplicate_of), ("similarity", dec.similarity))}
+    status_text = pa.array([str(s) for s in decide.STATUSES], pa.string())
+    totals = {"counts": Counter(), "reasons": Counter(), "compute": 0.0, "points": 0, "shard_points": 0}
+    for a in range(0, max(n, 1), ASSEMBLE_ROWS):
+        b = min(n, a + ASSEMBLE_ROWS)
+        norm = norm_stage.records_at(state.norm_entries[a:b], NORM_RECORD)
+        sample = sample_stage.records_at(state.sample_entries[a:b], SAMPLE_RECORD) if sample_stage else None
+        status = dec.status[a:b]
+        columns = {}
+        for f in fmt.ASSETS_SCHEMA:
+            name = f.name
+            if name == "input_index":
+                col = pa.array(np.arange(a, b, dtype=np.int64))
+            elif name == "asset_id":
+                col = state.asset_id.slice(a, b - a)
+            elif name in INPUT_FIELDS:
+                col = table.column(name).slice(a, b - a)
+            elif name == "status":
+                col = status_text.take(pa.array(status.astype(np.int64)))
+            elif name in ("mesh_file", "shard_file"):
+                folder = "meshes" if name == "mesh_file" else "shards"
+                col = _file_column(file_of.get(folder), names.get(folder, []), a, b, "" if name == "mesh_file" else None)
+            elif sample is not None and name in SAMPLE_FIELDS:
+                col = pc.if_else(pa.array(state.sample_entries[a:b] >= 0), sample.column(name), norm.column(name))
+            else:
+                col = norm.column(name)
+            if name in decided:
+                col = _override(col, decided[name], getattr(dec, name), a, b, f.type)
+            if name in ("reason", "duplicate_of", "mesh_file"):
+                col = pc.fill_null(col, "")
+            columns[name] = col.cast(f.type) if col.type != f.type else col
+        chunk = pa.Table.from_pydict(columns, schema=fmt.ASSETS_SCHEMA)
+        writer.write(chunk)
+        _tally(totals, chunk, status, file_of, hashes, a, b)
+    totals.update({folder: [(names[folder][k], h) for k, h in enumerate(hashes[folder])] for folder, _ in packs})
+    return totals
+
+
+class _FileHash:
+    """A packed file's members (asset ids, in order) and content (id, source bytes, cleaned geometry),
+    hashed as its rows are assembled (``_members_hash`` and ``_content_hash`` of the whole list)."""
+
+    def __init__(self):
+        self.members, self.content = hashlib.sha256(), hashlib.sha256()
+        self.first = self.last = None
+
+    def add(self, asset_id: str, source_sha256, geometry_hash) -> None:
+        sep = b"\n" if self.first is not None else b""
+        self.members.update(sep + asset_id.encode())
+        self.content.update(sep + f"{asset_id}\t{source_sha256}\t{geometry_hash}".encode("utf-8", "surrogatepass"))
+        if self.first is None:
+            self.first = asset_id
+        self.last = asset_id
+
+
+def _tally(totals: dict, chunk: pa.Table, status: np.ndarray, file_of: dict, hashes: dict, a: int, b: int) -> None:
+    counts = np.bincount(status.astype(np.int64), minlength=len(decide.STATUSES))
+    totals["counts"].update({s: int(c) for s, c in zip(decide.STATUSES, counts) if c})
+    failed = np.flatnonzero(status == decide.FAILED)
+    if len(failed):
+        totals["reasons"].update(reason_pattern(r) for r in chunk.column("reason").take(pa.array(failed)).to_pylist())
+    seconds = [pc.sum(pc.fill_null(chunk.column(c), 0)).as_py() or 0 for c in ("seconds", "sample_seconds")]
+    totals["compute"] += sum(seconds)
+    points = pc.fill_null(chunk.column("n_points"), 0).to_numpy(zero_copy_only=False)
+    in_shards = pc.is_valid(chunk.column("shard_file")).to_numpy(zero_copy_only=False)
+    totals["shard_points"] += int(points[in_shards].sum())
+    totals["points"] += int(points[in_shards & (status == decide.OK)].sum())
+    for folder, of in file_of.items():
+        members = np.flatnonzero(of[a:b] >= 0)
+        if not len(members):
+            continue
+        take = pa.array(members)
+        ids, sources, geometry = (chunk.column(c).take(take).to_pylist()
+                                  for c in ("asset_id", "source_sha256", "geometry_hash"))
+        for k, aid, src, g in zip(of[a:b][members].tolist(), ids, sources, geometry):
+            hashes[folder][k].add(aid, src, g)
+
+
+def _file_column(of: np.ndarray | None, names: list[str], a: int, b: int, default) -> pa.Array:
+    if of is None:
+        return pa.array([default] * (b - a), pa.string())
+    k = of[a:b]
+    text = pa.array([*names, default], pa.string())
+    return text.take(pa.array(np.where(k >= 0, k, len(names))))
+
+
+def _override(col: pa.Array, rows: np.ndarray, values: dict, a: int, b: int, kind: pa.DataType) -> pa.Array:
+    """``col`` (rows ``a``..``b``) with ``values[row]`` in place for the decided ``rows`` in range."""
+    lo, hi = np.searchsorted(rows, a), np.searchsorted(rows, b)
+    if lo == hi:
+        return col
+    inside = rows[lo:hi]
+    mask = np.zeros(b - a, bool)
+    mask[inside - a] = True
+    return pc.replace_with_mask(col.cast(kind), pa.array(mask), pa.array([values[r] for r in inside.tolist()], kind))
+
+
+def _pack_jobs(groups: list, hashed: list, row_entries: np.ndarray, stage: StageDir, out_dir: Store,
+               row_group: int) -> list[dict]:
+    """The pack tasks of one folder: per file its path, members and the piece locations of their rows."""
+    if not groups:
+        return []
+    folder = groups[0][0].split("/", 1)[0]
     previous = {f["path"]: f for f in _previous_files(out_dir).get(folder, [])}
     packed = _read_packed(out_dir)
+    entries = stage.entries
+    piece, row = entries.column("piece"), entries.column("row")
     jobs = []
-    sizes = [size_of(r) for r in records]
-    for n, group in enumerate(pack_groups(sizes, target)):
-        rel = name_format.format(n)
-        jobs.append({"path": rel, "store": out_dir, "bytes": sum(sizes[i] for i in group),
-                     "locations": [stage.location(key(records[i])) for i in group], "stage": stage,
-                     "row_group": row_group, "asset_ids": [records[i].asset_id for i in group],
-                     "content": _content_hash([records[i] for i in group]),
+    for (rel, rows), (_, h) in zip(groups, hashed):
+        at = row_entries[rows]
+        ids, inverse = np.unique(piece[at], return_inverse=True)
+        jobs.append({"path": rel, "store": out_dir, "stage": stage, "row_group": row_group,
+                     "bytes": 0, "n": len(rows), "pieces": [entries.pieces[i] for i in ids.tolist()],
+                     "piece_of": inverse.astype(np.int32), "rows": row[at],
+                     "members": h.members.hexdigest()[:16], "first_asset": h.first, "last_asset": h.last,
+                     "content": h.content.hexdigest()[:16],
                      "previous": previous.get(rel), "version": _version_of(packed, previous.get(rel))})
     return jobs
 
 
 def _run_packs(executor, packs: list[tuple[str, list[dict]]], progress: bool) -> dict[str, list[dict]]:
     """Run every stage's pack jobs as one set of tasks, largest first; {folder: file entries in order}."""
-    jobs = sorted((j for _, js in packs for j in js), key=lambda j: -j["bytes"])
+    jobs = sorted((j for _, js in packs for j in js), key=lambda j: -j["n"])
     done = {}
-    for job, info in _tasks(executor, pack_task, jobs,
-                            key=lambda j: name_hash(j["path"] + ":" + _members_hash(j["asset_ids"])),
+    for job, info in _tasks(executor, pack_task, jobs, key=lambda j: name_hash(j["path"] + ":" + j["members"]),
                             desc="pack", progress=progress, unit="file"):
         if isinstance(info, TaskDied):
             raise RuntimeError(f"packing {job['path']} failed: {info.reason}")
-        done[job["path"]] = {**info, "_asset_ids": job["asset_ids"]}
+        done[job["path"]] = info
     return {folder: [done[j["path"]] for j in js] for folder, js in packs}
 
 
@@ -640,10 +938,6 @@ def _version_of(packed: dict, previous: dict | None) -> str | None:
     return None
 
 
-def _write_assets(out_dir: Store, records: list[AssetRecord]) -> None:
-    layout.write_assets(out_dir, [r.to_row() for r in records])
-
-
 def code_version() -> str:
     """Package version plus the git commit of this checkout when there is one."""
     import subprocess
@@ -661,29 +955,25 @@ def code_version() -> str:
     return f"{v}+g{sha}" if sha else v
 
 
-def _manifest(records: list[AssetRecord], files: dict, config: RunConfig) -> dict:
+def _manifest(totals: dict, files: dict, config: RunConfig) -> dict:
     return manifest_json(
         config=config.to_dict(), config_hash=config.content_hash(), files=files,
-        asset_counts=Counter(r.status for r in records),
-        points=sum(r.n_points or 0 for r in records if r.status == AssetStatus.OK and r.shard_file),
+        asset_counts=totals["counts"], points=totals["points"],
         code_version=code_version(), stage_code_version=stage_code_version(), libraries=library_versions())
 
 
-def _summary(records, out_dir, files, wall, executor) -> Summary:
-    counts = Counter(r.status for r in records)
-    reasons = Counter(reason_pattern(r.reason) for r in records if r.status == AssetStatus.FAILED)
+def _summary(totals: dict, n: int, out_dir, files, wall, executor) -> Summary:
     written = sum(f["bytes"] for group in files.values() for f in group)
     cores = getattr(executor, "n_workers", 1)
-    compute = sum((r.seconds or 0) + (r.sample_seconds or 0) for r in records)
     timing = {"wall seconds": round(wall, 2), "workers": cores,
-              "assets per second": round(len(records) / wall, 3) if wall else None,
-              "assets per second per core": round(len(records) / wall / cores, 3) if wall else None,
-              "mean per-asset compute seconds": round(compute / max(len(records), 1), 3)}
+              "assets per second": round(n / wall, 3) if wall else None,
+              "assets per second per core": round(n / wall / cores, 3) if wall else None,
+              "mean per-asset compute seconds": round(totals["compute"] / max(n, 1), 3)}
     shards = files.get("shards")
     if shards:
-        points = sum(r.n_points or 0 for r in records if r.shard_file)
-        if points:  # a --no-samples run stores none
-            timing["shard bytes per point"] = round(sum(f["bytes"] for f in shards) / points, 3)
+        if totals["shard_points"]:  # a --no-samples run stores none
+            timing["shard bytes per point"] = round(sum(f["bytes"] for f in shards) / totals["shard_points"], 3)
         rows = sum(f["rows"] for f in shards)
         timing["shard bytes per asset"] = round(sum(f["bytes"] for f in shards) / max(rows, 1))
-    return Summary(counts=counts, reasons=reasons, bytes_written=written, out_dir=out_dir, timing=timing)
+    return Summary(counts=Counter(totals["counts"]), reasons=totals["reasons"], bytes_written=written, out_dir=out_dir,
+                   timing=timing)

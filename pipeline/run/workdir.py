@@ -38,7 +38,6 @@ import hashlib
 import json
 import os
 import re
-import sys
 import tempfile
 import time
 import weakref
@@ -199,9 +198,12 @@ class StageDir:
     _segments: LogSegments | None = None  # on a store: the log's segments (``log_path`` is their local copy)
 
     def __init__(self, out_dir: str | Store, stage: str, config: dict, schema: pa.Schema,
-                 upstream: StageDir | None = None):
+                 upstream: StageDir | None = None, summary: pa.Schema | None = None):
         """``upstream``: the stage whose committed rows this one's are computed from; on a store its
-        log is committed before each of this one's segments (no entry is committed before its source)."""
+        log is committed before each of this one's segments (no entry is committed before its source).
+        ``summary``: the record fields the index keeps in columns (``entries``), for the driver's
+        decisions over every asset without reading the records back."""
+        self.summary = summary if summary is not None else pa.schema([])
         self.name = f"{stage}-{config_hash(stage_key(config))}"
         self.upstream = upstream
         self.store = open_output(out_dir).sub(f"{layout.WORK_DIR}/{self.name}")
@@ -213,67 +215,100 @@ class StageDir:
         else:
             self._segments = LogSegments(self.store)
             self.log_path = self._segments.mirror
-        self._index: dict[str, tuple] = {}
+        self._entries = None
         self._fh = None
 
     # ---- driver side
 
     def load(self) -> int:
-        """Index every committed entry by work key in one pass over the log; returns the count.
+        """Index every committed entry in one pass over the log; returns how many keys are committed.
 
-        The index holds per asset only (status, piece, row, byte offset of its line, source): about
-        300 bytes plus the input's path, so a million committed assets fit in a few hundred MB;
-        ``record`` reads the full line back on demand. The last line for a key wins; a torn last
-        line is ignored and cut off, so the next append starts a line of its own.
+        The index is columnar (``pipeline.run.entries.Entries``): per log line its key, status, piece,
+        row, byte offset and a 64-bit hash of its source, plus the record's ``summary`` fields (what the
+        driver decides with), each in an Arrow or numpy array: about 100 bytes per asset plus its key,
+        whatever the record holds; ``record`` reads the full line back on demand. The last line for a
+        key wins; a torn last line is ignored and cut off, so the next append starts a line of its own.
         """
-        self._index = {}
-        intern = sys.intern
-        torn_at = None
+        from pipeline.run.entries import Entries
+
         if self._segments is not None:
             self.close()
             with open(self.log_path, "wb") as fh:
                 fh.write(self._segments.fetch())
-        if os.path.exists(self.log_path):
-            with open(self.log_path, "rb") as fh:
-                offset = 0
-                for line in fh:
-                    start, offset = offset, offset + len(line)
-                    if not line.endswith(b"\n"):
-                        torn_at = start  # the driver died mid-append: that asset is not committed
-                        break
-                    try:
-                        key, status, piece, row, *source = json.loads(line[:line.index(b"\t")])
-                    except ValueError:
-                        continue
-                    self._index[key] = (intern(status), intern(piece) if piece else None, row, start,
-                                        _source(source[0]) if source else None)
+        self._entries = Entries(self.summary)
+        torn_at = self._entries.read_log(self.log_path) if os.path.exists(self.log_path) else None
         if torn_at is not None:
             os.truncate(self.log_path, torn_at)
-        return len(self._index)
+        return self._entries.n_keys
+
+    @property
+    def entries(self):
+        """The columnar index of the committed entries (``load`` first)."""
+        return self._entries
 
     def done(self, key: str) -> bool:
-        return key in self._index
+        return self._entries.find(key) >= 0
 
     def status(self, key: str) -> str:
-        return self._index[key][0]
+        return self._entries.status_of(self._found(key))
 
     def location(self, key: str) -> Location:
         """Where the asset's row is (a failed asset has none: both None)."""
-        _, piece, row, _, _ = self._index[key]
-        return Location(piece, row)
+        return self._entries.location_of(self._found(key))
 
     def source(self, key: str) -> tuple | None:
         """What the committed entry was computed from (``LogEntry.source``); None when not recorded."""
-        return self._index[key][4]
+        return self.source_at(self._found(key))
 
     def record(self, key: str) -> dict:
         """The asset's full record, read back from its log line."""
-        offset = self._index[key][3]
+        return self.record_at(self._found(key))
+
+    def _found(self, key: str) -> int:
+        entry = self._entries.find(key)
+        if entry < 0:
+            raise KeyError(key)
+        return entry
+
+    def _line(self, entry: int) -> bytes:
         if self._fh is None:
             self._fh = open(self.log_path, "rb")
-        self._fh.seek(offset)
-        line = self._fh.readline()
+        self._fh.seek(int(self._entries.offset_of(entry)))
+        return self._fh.readline()
+
+    def record_at(self, entry: int) -> dict:
+        """The full record of entry number ``entry`` (``entries``)."""
+        line = self._line(entry)
         return json.loads(line[line.index(b"\t") + 1:])
+
+    def source_at(self, entry: int) -> tuple | None:
+        """The source of entry number ``entry``, read back from its line (the index keeps a hash)."""
+        line = self._line(entry)
+        head = json.loads(line[:line.index(b"\t")])
+        return tuple(head[4]) if len(head) > 4 else None
+
+    def records_at(self, entries, schema: pa.Schema) -> pa.Table:
+        """The records of ``entries`` (numbers, -1: none, an all-null row) as a table of ``schema``'s
+        fields (keys the record lacks are null; a record key outside ``schema`` raises ValueError)."""
+        from pipeline.run.entries import records_table
+
+        return records_table(self._record_blobs(entries), schema)
+
+    def _record_blobs(self, entries) -> list[bytes]:
+        import mmap
+
+        offsets = self._entries.offsets(entries)
+        if not os.path.getsize(self.log_path):
+            return [b"{}"] * len(offsets)
+        with open(self.log_path, "rb") as fh, mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) as mm:
+            out = []
+            for start in offsets.tolist():
+                if start < 0:
+                    out.append(b"{}")
+                    continue
+                end = mm.find(b"\n", start)
+                out.append(mm[mm.find(b"\t", start) + 1:end])
+            return out
 
     def commit(self) -> None:
         """On a store: write the entries appended since the last segment (locally each append is in
@@ -305,7 +340,7 @@ class StageDir:
         if self._segments is not None and self._segments.add(b"".join(blobs)):
             self.commit()
         for e, blob in zip(entries, blobs):
-            self._index[e.key] = (e.record.get("status", ""), e.piece, e.row, offset, _source(e.source))
+            self._entries.add(e.key, e.record, e.piece, e.row, offset, e.source)
             offset += len(blob)
 
     # ---- task side
@@ -336,14 +371,7 @@ class StageDir:
 
     def __getstate__(self) -> dict:
         """Tasks get the folder, never the driver's million-entry index, its open log or its segments."""
-        return {**self.__dict__, "_index": {}, "_fh": None, "_segments": None, "upstream": None}
-
-
-def _source(value) -> tuple | None:
-    """A source as the index keeps it: a tuple (JSON gives a list), its strings interned (pieces repeat)."""
-    if value is None:
-        return None
-    return tuple(sys.intern(v) if isinstance(v, str) else v for v in value)
+        return {**self.__dict__, "_entries": None, "_fh": None, "_segments": None, "upstream": None}
 
 
 def write_json_atomic(path: str, value: dict, indent: int | None = None) -> None:

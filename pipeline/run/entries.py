@@ -1,0 +1,268 @@
+"""A stage's committed entries as columns: the driver's index of a work log (``workdir.StageDir``).
+
+One row per log line, in log order: its key (an Arrow string array), status, piece and row, the
+byte offset of the line, a 64-bit hash of its source (``source_hash``; 0 when none is recorded) and
+the record fields of the stage's ``summary`` schema (what the driver decides with: the asset id,
+the geometry hash, the face count ...). A later line for a key supersedes an earlier one; every line
+keeps its entry number, so numbers handed out stay valid while entries are added.
+
+The driver looks entries up for all its assets at once (``lookup``: a hash join in Arrow, no Python
+object per asset) and reads only the columns it needs; ``find`` serves the few per-key questions
+(building a key dictionary the first time it is asked).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.json as pj
+
+__all__ = ["Entries", "source_hash", "records_table"]
+
+CHUNK_BYTES = 32 << 20  # the log is read this much at a time
+_JSON_BLOCK = 8 << 20
+
+
+def source_hash(source) -> int:
+    """A 64-bit hash of an entry's source (a tuple or list; None: 0), as the log's JSON writes it."""
+    if source is None:
+        return 0
+    blob = json.dumps(list(source)).encode("utf-8", "surrogatepass")
+    return int.from_bytes(hashlib.blake2b(blob, digest_size=8).digest(), "little") or 1
+
+
+def records_table(blobs: list[bytes], schema: pa.Schema, ignore_other_keys: bool = False) -> pa.Table:
+    """The JSON records ``blobs`` (one object each) as a table of ``schema``: a key a record lacks is
+    null; a key outside ``schema`` raises ValueError naming it unless ``ignore_other_keys``.
+
+    Parsed by Arrow's JSON reader; a batch it cannot read exactly (a value of another type, text
+    that is not UTF-8) goes through Python's ``json`` and the schema's own conversion instead."""
+    if not blobs:
+        return schema.empty_table()
+    if len(schema):
+        try:
+            table = pj.read_json(io.BytesIO(b"\n".join(blobs)), read_options=pj.ReadOptions(block_size=_JSON_BLOCK),
+                                 parse_options=pj.ParseOptions(explicit_schema=schema, unexpected_field_behavior=(
+                                     "ignore" if ignore_other_keys else "error")))
+            if table.num_rows == len(blobs):
+                return table.select(schema.names).cast(schema)
+        except (pa.ArrowInvalid, pa.ArrowTypeError, pa.ArrowNotImplementedError):
+            pass
+    rows = [json.loads(b) for b in blobs]
+    if not ignore_other_keys:
+        names = set(schema.names)
+        unknown = sorted({k for r in rows for k in r if k not in names})
+        if unknown:
+            raise ValueError(f"not assets.parquet columns: {unknown}")
+    if not len(schema):
+        return pa.table({"_": pa.nulls(len(rows))}).drop_columns(["_"])
+    return pa.Table.from_pydict({f.name: [r.get(f.name) for r in rows] for f in schema}, schema=schema)
+
+
+class Entries:
+    """The committed entries of one stage, in columns (see the module's docstring)."""
+
+    def __init__(self, summary: pa.Schema):
+        self.summary = summary
+        self._statuses: list[str] = []
+        self._status_id: dict[str, int] = {}
+        self._pieces: list[str | None] = [None]
+        self._piece_id: dict[str | None, int] = {None: 0}
+        self._done: dict[str, list] = {"keys": [], "status": [], "piece": [], "row": [], "offset": [], "source": [],
+                                       **{f.name: [] for f in summary}}  # arrays, one per batch of lines
+        self._added: dict[str, list] = {k: [] for k in self._done}  # Python values of entries added since
+        self._cache: dict = {}
+        self._latest: dict[str, int] | None = None  # key -> entry, built by the first ``find``
+
+    # ---- building
+
+    def read_log(self, path: str) -> int | None:
+        """Index the lines of the log at ``path``; returns the offset of a torn last line (None: none)."""
+        offset = 0
+        with open(path, "rb") as fh:
+            rest = b""
+            while True:
+                chunk = fh.read(CHUNK_BYTES)
+                if not chunk:
+                    break
+                data = rest + chunk
+                cut = data.rfind(b"\n") + 1
+                rest = data[cut:]
+                if cut:
+                    self._read_lines(data[:cut], offset)
+                    offset += cut
+        return offset if rest else None
+
+    def _read_lines(self, data: bytes, offset: int) -> None:
+        lines = data.split(b"\n")[:-1]
+        starts = np.zeros(len(lines), np.int64)
+        if lines:
+            starts[1:] = np.cumsum(np.fromiter(map(len, lines), np.int64, len(lines)))[:-1] + np.arange(1, len(lines))
+        starts += offset
+        heads, records, keep = [], [], []
+        for i, line in enumerate(lines):
+            tab = line.find(b"\t")
+            head = _head(line[:tab]) if tab >= 0 else None
+            if head is not None:
+                heads.append(head)
+                records.append(line[tab + 1:] or b"{}")
+                keep.append(i)
+        if not heads:
+            return
+        done = self._done
+        done["keys"].append(pa.array([_key(h[0]) for h in heads], pa.binary()))
+        done["status"].append(np.fromiter((self._status(h[1]) for h in heads), np.int16, len(heads)))
+        done["piece"].append(np.fromiter((self._piece(h[2]) for h in heads), np.int32, len(heads)))
+        done["row"].append(np.fromiter((-1 if h[3] is None else h[3] for h in heads), np.int64, len(heads)))
+        done["offset"].append(starts[np.asarray(keep, np.int64)])
+        done["source"].append(np.fromiter((source_hash(h[4]) for h in heads), np.uint64, len(heads)))
+        if len(self.summary):
+            table = records_table(records, self.summary, ignore_other_keys=True)
+            for f in self.summary:
+                done[f.name].append(table.column(f.name).combine_chunks())
+        self._cache.clear()
+        self._latest = None
+
+    def add(self, key: str, record: dict, piece: str | None, row: int | None, offset: int, source) -> None:
+        """An entry appended to the log at ``offset`` (its record, piece, row and source)."""
+        added = self._added
+        added["keys"].append(_key(key))
+        added["status"].append(self._status(record.get("status", "")))
+        added["piece"].append(self._piece(piece))
+        added["row"].append(-1 if row is None else row)
+        added["offset"].append(offset)
+        added["source"].append(source_hash(source))
+        for f in self.summary:
+            added[f.name].append(record.get(f.name))
+        if self._latest is not None:
+            self._latest[_key(key)] = self.n_entries - 1
+        self._cache.clear()
+
+    def _status(self, status: str) -> int:
+        if status not in self._status_id:
+            self._status_id[status] = len(self._statuses)
+            self._statuses.append(status)
+        return self._status_id[status]
+
+    def _piece(self, piece: str | None) -> int:
+        if piece not in self._piece_id:
+            self._piece_id[piece] = len(self._pieces)
+            self._pieces.append(piece)
+        return self._piece_id[piece]
+
+    # ---- columns
+
+    @property
+    def n_entries(self) -> int:
+        return sum(len(a) for a in self._done["keys"]) + len(self._added["keys"])
+
+    @property
+    def n_keys(self) -> int:
+        keys = self.column("keys")
+        return pc.count_distinct(keys).as_py() if len(keys) else 0
+
+    def column(self, name: str):
+        """Column ``name`` over every entry: ``keys`` and the summary fields as Arrow arrays; ``status``,
+        ``piece`` (ids: ``pieces``), ``row`` (-1: none), ``offset`` and ``source`` as numpy arrays."""
+        if name not in self._cache:
+            done, added = self._done[name], self._added[name]
+            if name == "keys" or name in self.summary.names:
+                kind = pa.binary() if name == "keys" else self.summary.field(name).type
+                parts = [*done, pa.array(added, kind)] if added else done
+                self._cache[name] = pa.concat_arrays(parts) if parts else pa.array([], kind)
+            else:
+                dtype = {"status": np.int16, "piece": np.int32, "row": np.int64, "offset": np.int64,
+                         "source": np.uint64}[name]
+                parts = [*done, np.asarray(added, dtype)] if added else done
+                self._cache[name] = np.concatenate(parts).astype(dtype) if parts else np.zeros(0, dtype)
+        return self._cache[name]
+
+    @property
+    def statuses(self) -> list[str]:
+        """The status text of each status code."""
+        return self._statuses
+
+    def status_code(self, status: str) -> int:
+        """The code of ``status`` (-1 when no entry has it)."""
+        return self._status_id.get(status, -1)
+
+    @property
+    def pieces(self) -> list[str | None]:
+        """The piece name of each piece id (id 0: no piece)."""
+        return self._pieces
+
+    def lookup(self, keys: pa.Array) -> np.ndarray:
+        """The entry number of each of ``keys``' latest line (int64; -1 where a key has none); ``keys``
+        binary (``_key``) or text."""
+        if pa.types.is_string(keys.type):
+            keys = keys.cast(pa.binary())
+        if not len(keys):
+            return np.zeros(0, np.int64)
+        n = self.n_entries
+        if not n:
+            return np.full(len(keys), -1, np.int64)
+        if "reversed" not in self._cache:
+            self._cache["reversed"] = self.column("keys").take(pa.array(np.arange(n - 1, -1, -1)))
+        found = pc.index_in(keys, value_set=self._cache["reversed"]).fill_null(-1).to_numpy(zero_copy_only=False)
+        found = found.astype(np.int64)
+        return np.where(found >= 0, n - 1 - found, -1)
+
+    def find(self, key: str) -> int:
+        """The entry number of ``key``'s latest line, -1 when it has none."""
+        if self._latest is None:
+            self._latest = {k: i for i, k in enumerate(self.column("keys").to_pylist())}
+        return self._latest.get(_key(key), -1)
+
+    # ---- one entry (read without concatenating the columns, so appends between reads stay cheap)
+
+    def _value(self, name: str, entry: int):
+        done = self._done[name]
+        for part in done:
+            if entry < len(part):
+                value = part[entry]
+                return value.as_py() if isinstance(value, pa.Scalar) else value
+            entry -= len(part)
+        return self._added[name][entry]
+
+    def status_of(self, entry: int) -> str:
+        return self._statuses[int(self._value("status", entry))]
+
+    def location_of(self, entry: int):
+        from pipeline.run.workdir import Location
+
+        row = int(self._value("row", entry))
+        return Location(self._pieces[int(self._value("piece", entry))], None if row < 0 else row)
+
+    def offset_of(self, entry: int) -> int:
+        return int(self._value("offset", entry))
+
+    def value_of(self, name: str, entry: int):
+        """The summary field ``name`` of one entry (a Python value)."""
+        return self._value(name, entry)
+
+    def offsets(self, entries) -> np.ndarray:
+        """The log offsets of ``entries`` (-1 stays -1)."""
+        entries = np.asarray(entries, np.int64)
+        off = self.column("offset")
+        return np.where(entries >= 0, off[np.maximum(entries, 0)] if len(off) else -1, -1)
+
+
+def _key(key: str) -> bytes:
+    """A key as the index holds it (bytes: a key may hold a lone surrogate, e.g. a file name)."""
+    return key.encode("utf-8", "surrogatepass")
+
+
+def _head(blob: bytes):
+    """(key, status, piece, row, source or None) of a log line's head; None when it is unreadable."""
+    try:
+        key, status, piece, row, *source = json.loads(blob)
+    except (ValueError, TypeError):
+        return None
+    if not isinstance(key, str) or not isinstance(status, str) or (row is not None and not isinstance(row, int)):
+        return None
+    return key, status, piece, row, source[0] if source else None
