@@ -62,7 +62,7 @@ from functools import lru_cache
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
 
-DATA_VERSION = 2  # bump when the synthetic data changes
+DATA_VERSION = 3  # bump when the synthetic data changes
 POOL = 4096  # distinct piece rows per stage
 PIECE_ROWS = 64  # rows per piece (the driver's MAX_BATCH)
 N_FILES = 16
@@ -230,7 +230,7 @@ def _flush(pending, at_least: int) -> None:
     for stage, entries in pending:
         if len(entries) >= at_least:
             stage.append(entries)
-            stage._index.clear()  # the generator keeps no index; the driver's load() builds its own
+            stage.load_empty()  # the generator keeps no index; the driver's load() builds its own
             entries.clear()
 
 
@@ -239,6 +239,7 @@ def generate(p: dict, n: int) -> dict:
     import numpy as np
 
     from pipeline.errors import AssetStatus
+    from pipeline.geometry.neardup import descriptor
     from pipeline.run.workdir import LogEntry
 
     if os.path.exists(p["base"]):
@@ -248,7 +249,10 @@ def generate(p: dict, n: int) -> dict:
     _write_inputs(p)
     real = _real_records(p, config)
     norm_stage, sample_stage = _stages(p["run"], config)
+    for stage in (norm_stage, sample_stage):
+        stage.load_empty()
     mesh_at, shard_at = _write_pools(norm_stage, sample_stage, real["shard_row"])
+    pool_extents = [descriptor(_pool_mesh(m)[0]).tolist() for m in range(POOL)]  # as the normalize task records them
     rng = np.random.default_rng(SEED)
 
     # rows -> keys: 0.5 % of the rows repeat an earlier row's uid
@@ -281,9 +285,7 @@ def generate(p: dict, n: int) -> dict:
     geometry = [geo[64 * j:64 * j + 64] for j in range(d)]
     ok = np.flatnonzero(kk == 0)
     copies = ok[1:][rng.random(len(ok) - 1) < 0.02] if len(ok) > 1 else ok[:0]
-    # an exact copy of an earlier ok asset's cleaned geometry; the original's uid is on one row only (the
-    # driver's early sampling takes repeated inputs in the order of their last row, its duplicate marking
-    # in the order of their first: with a repeated original the two disagree, and a copy is sampled)
+    # an exact copy of an earlier ok asset's cleaned geometry; the original's uid is on one row only
     sources = ok[(np.bincount(u, minlength=n)[keys[ok]] == 1) & ~np.isin(ok, copies)]
     copies = copies[copies > sources[0]] if len(sources) else copies[:0]
     for j in copies:
@@ -326,6 +328,7 @@ def generate(p: dict, n: int) -> dict:
                 counts["filtered"] += 1
             else:
                 at = mesh_at[int(rank[j]) % POOL]
+                rec["extents"] = pool_extents[int(rank[j]) % POOL]
                 norm_entries.append(LogEntry(key, rec, *at, source=stamp))
                 if copy[j]:
                     counts["duplicate"] += 1
@@ -383,8 +386,8 @@ def _phases(runner) -> list:
     import psutil
 
     proc, log = psutil.Process(), []
-    names = ["expand_inputs", "prepare_out_dir", "normalize_todo", "_normalize_then_sample", "mark_duplicates",
-             "mark_near_duplicates", "_run_sample", "_pack_jobs", "_run_packs", "_with_file", "_write_assets",
+    names = ["expand_inputs", "prepare_out_dir", "normalize_todo_rows", "_normalize_then_sample", "decide_inputs",
+             "_run_sample", "assemble", "_pack_jobs", "_run_packs",
              "_manifest", "write_manifest", "remove_unlisted", "_summary"]
     for name in names:
         fn = getattr(runner, name, None)
@@ -430,6 +433,15 @@ class _PoolRows:
         return table.set_column(0, "asset_id", pa.array(self._ids, pa.string()))
 
 
+def _member_ids(stage, entries) -> list[str]:
+    """The asset ids of a packed file's members, from the stage's index (the sample stage is keyed by them)."""
+    import pyarrow as pa
+
+    column = "asset_id" if "asset_id" in stage.entries.summary.names else "keys"
+    ids = stage.entries.column(column).take(pa.array(entries)).to_pylist()
+    return [i.decode() if isinstance(i, bytes) else i for i in ids]
+
+
 def _first_pool_row(stage, _cache={}):
     if stage.name not in _cache:
         piece = sorted(os.listdir(os.path.join(stage.root, "pieces")))[0]
@@ -441,7 +453,6 @@ def drive(p: dict, what: str, mode: str) -> dict:
     """One driver run in this (fresh) process. ``what``: 'first' (packs, rows from the pool), 'resume'
     (the measured no-op resume) or 'resume-no-near' (the same with --no-near-duplicates); ``mode``: ''
     (measured, its steps timed), 'profile' or 'memory'."""
-    from pipeline.format import layout
     from pipeline.run import runner
     from pipeline.run.executors import make_executor
     from pipeline.run.normalize import preload
@@ -453,19 +464,23 @@ def drive(p: dict, what: str, mode: str) -> dict:
     runner.sample_task = _no_compute("sample task")
     if what == "first":
         pack_task = runner.pack_task
+        pack_jobs = runner._pack_jobs
         runner.pack_task = lambda job: pack_task(dict(job, stage=_PoolRows(job["stage"], job["asset_ids"])))
+        runner._pack_jobs = lambda groups, hashed, at, stage, *a: [
+            dict(job, asset_ids=_member_ids(stage, at[rows])) for job, (_, rows) in
+            zip(pack_jobs(groups, hashed, at, stage, *a), groups)]
     phases = _phases(runner) if mode == "" and what != "first" else None
     before = _listed_files(p["run"])
     executor = make_executor(args.workers, args.scheduler, worker_setup=preload)
     if mode == "memory":
         import tracemalloc
 
-        write_assets, top = layout.write_assets, []
+        assemble, top = runner.assemble, []
 
         def snapshot_first(*a, **kw):
             top.extend(tracemalloc.take_snapshot().statistics("lineno")[:15])
-            return write_assets(*a, **kw)
-        layout.write_assets = snapshot_first
+            return assemble(*a, **kw)
+        runner.assemble = snapshot_first
         tracemalloc.start()
     peak = _Peak()
     import psutil

@@ -17,6 +17,7 @@ import threading
 
 from pipeline.cli import data, inspect, model
 from pipeline.cli.options import EXIT_ASSETS_FAILED, OptionValueError, UsageError, name_numeric_options
+from pipeline.run.executors import request_stop, stop_requested
 
 __all__ = ["EXIT_ASSETS_FAILED", "UsageError", "build_parser", "main"]
 
@@ -56,7 +57,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         check_outputs(args)
         with output_lock(args, argv):
-            return args.func(args)
+            status = args.func(args)
+        return stop_requested() or status
     except (InputError, OutDirError, FileNotFoundError, KeyError, ValueError) as err:
         msg = err.args[0] if isinstance(err, KeyError) and err.args else err
         print(f"lato {args.command}: error: {printable(str(msg))}", file=sys.stderr)
@@ -74,6 +76,7 @@ def _exit_on_sigterm():
         return None
 
     def terminate(signum, frame):
+        request_stop(128 + signum)  # also seen by the task loops, should the exception below be swallowed
         raise SystemExit(128 + signum)
 
     return signal.signal(signal.SIGTERM, terminate)

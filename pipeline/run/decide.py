@@ -181,12 +181,12 @@ def apply_fidelity_filters(dec: Decisions, figures: dict[str, np.ndarray], curat
     """Make 'filtered' every ok row whose figure breaks a threshold of ``curation`` (the first rule
     broken names the reason); ``figures``: {figure: float array per row, NaN where none}."""
     undecided = dec.status == OK
-    for name, figure, sense, option in FIDELITY_RULES:
+    for rule in FIDELITY_RULES:
+        name, figure, sense, option = rule
         limit = getattr(curation, name)
         if limit is None:
             continue
         values = figures[figure]
-        rule = next(r for r in FIDELITY_RULES if r.name == name)
         with np.errstate(invalid="ignore"):
             broken = undecided & ~np.isnan(values) & rule.removes(values, limit)
         op = "<" if sense == "min" else ">"

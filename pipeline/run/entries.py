@@ -24,7 +24,7 @@ import pyarrow.json as pj
 
 __all__ = ["Entries", "source_hash", "records_table"]
 
-CHUNK_BYTES = 32 << 20  # the log is read this much at a time
+CHUNK_BYTES = 8 << 20  # the log is read this much at a time
 _JSON_BLOCK = 8 << 20
 
 

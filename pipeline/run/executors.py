@@ -24,20 +24,46 @@ class TaskDied:
     reason: str
 
 
+_STOP: dict[str, int | None] = {"status": None}
+
+
+def request_stop(status: int) -> None:
+    """Ask every running map to stop at its next task boundary and exit with ``status`` (a SIGTERM
+    handler's request: the exception it raises can be swallowed by code it interrupts, this cannot)."""
+    _STOP["status"] = status
+
+
+def stop_requested() -> int | None:
+    """The exit status a stop was requested with, or None."""
+    return _STOP["status"]
+
+
+def check_stop() -> None:
+    """Raise SystemExit when a stop was requested (``request_stop``)."""
+    if _STOP["status"] is not None:
+        raise SystemExit(_STOP["status"])
+
+
 class LocalExecutor:
     n_workers = 1
     dashboard = None
 
     def map_unordered(self, fn: Callable, items: Iterable, *args, key: Callable = str) -> Iterator[tuple[Any, Any]]:
         for item in items:
-            yield item, fn(item, *args)
+            check_stop()
+            result = fn(item, *args)
+            check_stop()
+            yield item, result
 
     def map_dynamic(self, fn: Callable, next_item: Callable[[], Any], *args,
                     key: Callable = str) -> Iterator[tuple[Any, Any]]:
         """Like ``map_unordered`` over items that appear while results arrive: ``next_item()``
         returns the next item or None (nothing to submit now); it is asked again after each result."""
         while (item := next_item()) is not None:
-            yield item, fn(item, *args)
+            check_stop()
+            result = fn(item, *args)
+            check_stop()
+            yield item, result
 
     def close(self) -> None:
         pass
@@ -94,6 +120,7 @@ class DaskExecutor:
                 break
         for fut in done:
             item, result = futures.pop(fut.key), _outcome(fut)
+            check_stop()
             submit_next()
             yield item, result
 
@@ -120,6 +147,7 @@ class DaskExecutor:
         fill()
         while futures:
             fut = next(done)
+            check_stop()
             yield futures.pop(fut.key), _outcome(fut)
             fill()
 

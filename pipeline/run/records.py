@@ -24,8 +24,9 @@ __all__ = ["AssetRecord", "INPUT_FIELDS", "SAMPLE_FIELDS", "DRIVER_FIELDS", "FIE
 
 INPUT_FIELDS = ("asset_id", "source", "path", "license", "uid", "name", "input_index")  # from the input (AssetRef)
 # the columns the sample stage's record sets (with ``status`` and ``reason`` when it failed)
-SAMPLE_FIELDS = ("n_points", "n_active_voxels", "n_vertex_voxels", "n_label_edges", "n_vertex_collisions", "row_bytes",
-                 "sample_seconds", "oracle_face_recall", "oracle_face_precision", "collision_rate", "max_faces_per_edge")
+SAMPLE_FIELDS = ("n_points", "n_active_voxels", "n_vertex_voxels", "n_label_edges", "n_vertex_collisions",
+                 "row_bytes", "sample_seconds", "oracle_face_recall", "oracle_face_precision", "collision_rate",
+                 "max_faces_per_edge")
 # what a stage's record may hold beside columns, for the driver only: the normalized mesh's sorted
 # bounding-box extents (``pipeline.geometry.neardup.descriptor``), so near-duplicates need no mesh loaded
 DRIVER_FIELDS = ("extents",)

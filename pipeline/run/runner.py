@@ -233,7 +233,7 @@ SAMPLE_SUMMARY = pa.schema([fmt.ASSETS_SCHEMA.field(n) for n in ("row_bytes", "n
 NORM_RECORD = pa.schema([*(f for f in fmt.ASSETS_SCHEMA if f.name not in INPUT_FIELDS or f.name == "asset_id"),
                          pa.field("extents", pa.list_(pa.float64()))])
 SAMPLE_RECORD = pa.schema([f for f in fmt.ASSETS_SCHEMA if f.name in SAMPLE_FIELDS + ("status", "reason")])
-ASSEMBLE_ROWS = 65536  # assets.parquet is written this many rows (one row group) at a time
+ASSEMBLE_ROWS = 16384  # assets.parquet is written this many rows (one row group) at a time
 
 
 def run(inputs: list[str], out_dir: str | Store, config: RunConfig, executor=None, *, retry_failed: bool = False,
@@ -792,7 +792,8 @@ def assemble(state: InputState, table: InputTable, norm_stage: StageDir, sample_
                 col = status_text.take(pa.array(status.astype(np.int64)))
             elif name in ("mesh_file", "shard_file"):
                 folder = "meshes" if name == "mesh_file" else "shards"
-                col = _file_column(file_of.get(folder), names.get(folder, []), a, b, "" if name == "mesh_file" else None)
+                empty = "" if name == "mesh_file" else None
+                col = _file_column(file_of.get(folder), names.get(folder, []), a, b, empty)
             elif sample is not None and name in SAMPLE_FIELDS:
                 col = pc.if_else(pa.array(state.sample_entries[a:b] >= 0), sample.column(name), norm.column(name))
             else:

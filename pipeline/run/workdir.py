@@ -241,6 +241,12 @@ class StageDir:
             os.truncate(self.log_path, torn_at)
         return self._entries.n_keys
 
+    def load_empty(self) -> None:
+        """Start an empty index without reading the log (a writer of entries that never reads them back)."""
+        from pipeline.run.entries import Entries
+
+        self._entries = Entries(self.summary)
+
     @property
     def entries(self):
         """The columnar index of the committed entries (``load`` first)."""

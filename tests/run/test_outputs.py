@@ -334,3 +334,28 @@ def test_sigterm_releases_the_lock(tmp_path):
         run.kill()
     assert run.returncode == 143, err
     assert not (out / LOCK_FILE).exists() and "Traceback" not in err
+
+
+def test_a_swallowed_sigterm_still_stops_the_run_at_the_next_task(monkeypatch):
+    # the handler's SystemExit can land inside code that swallows it (a destructor, a library's broad
+    # except): the stop it requested is seen by the task loop, which exits with the same status
+    from pipeline.run import executors
+
+    monkeypatch.setitem(executors._STOP, "status", None)
+    ran = []
+
+    def task(item):
+        ran.append(item)
+        if item == 1:
+            try:
+                executors.request_stop(143)
+                raise SystemExit(143)
+            except SystemExit:
+                pass  # swallowed
+        return item
+
+    with pytest.raises(SystemExit) as stopped:
+        list(executors.LocalExecutor().map_unordered(task, range(5)))
+    assert stopped.value.code == 143 and ran == [0, 1]
+    with pytest.raises(SystemExit):
+        list(executors.LocalExecutor().map_dynamic(task, iter(range(5)).__next__))
