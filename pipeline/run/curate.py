@@ -9,24 +9,26 @@
   them recomputes nothing.
 * ``filter_report``: for a run already done, what each threshold would remove (assets and faces)
   and the worst decile of face recall and precision in what remains (``lato curate DIR``).
-* near-duplicates: ``pipeline.geometry.neardup`` gives each mesh a groupable key; ``mark_near_duplicates``
-  compares only assets that share a key, each with the earlier ones (``NearDuplicateIndex``, which
-  a run also feeds while it normalizes, so it need not wait for the whole run before sampling), and
-  marks later copies ``duplicate`` with ``duplicate_of`` and ``similarity``.
+* near-duplicates: ``pipeline.geometry.neardup`` gives each mesh a groupable key;
+  ``pipeline.run.decide.mark_near_duplicates`` compares only assets that share a key, each with the
+  earlier ones (``NearDuplicateIndex``, which a run also feeds while it normalizes, so it need not
+  wait for the whole run before sampling), and marks later copies ``duplicate`` with
+  ``duplicate_of`` and ``similarity``. The run applies the fidelity thresholds the same way
+  (``decide.apply_fidelity_filters``, with ``fidelity_rule``'s reasons).
 """
 
 from __future__ import annotations
 
 import math
 import re
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 
 from pipeline.errors import AssetStatus
 from pipeline.eval.fidelity import FIDELITY_RULES, worst_decile
 from pipeline.run.records import AssetRecord
 
-__all__ = ["CurationConfig", "normalize_licence", "licence_rule", "fidelity_rule", "apply_fidelity_filters",
-           "filter_report", "format_filter_report", "mark_near_duplicates"]
+__all__ = ["CurationConfig", "normalize_licence", "licence_rule", "fidelity_rule", "filter_report",
+           "format_filter_report"]
 
 
 @dataclass(frozen=True)
@@ -86,21 +88,19 @@ def licence_rule(licence: str, config: CurationConfig) -> str:
 def fidelity_rule(record: AssetRecord, config: CurationConfig) -> str:
     """The first fidelity threshold the record breaks, as 'rule: detail', or ''."""
     for rule in FIDELITY_RULES:
-        name, figure, sense, option = rule
-        limit = getattr(config, name)
-        value = getattr(record, figure)
+        limit = getattr(config, rule.field)
+        value = getattr(record, rule.figure)
         if limit is None or value is None or (isinstance(value, float) and math.isnan(value)):
             continue
         if rule.removes(value, limit):
-            op = "<" if sense == "min" else ">"
-            return f"{name}: {figure} {value:.4f} {op} {limit} ({option})"
+            return fidelity_reason(rule, value, limit)
     return ""
 
 
-def apply_fidelity_filters(records: list[AssetRecord], config: CurationConfig) -> list[AssetRecord]:
-    """The records, in their order, with every ok one that breaks a threshold made ``filtered``."""
-    return [replace(r, status=AssetStatus.FILTERED, reason=rule)
-            if r.status == AssetStatus.OK and (rule := fidelity_rule(r, config)) else r for r in records]
+def fidelity_reason(rule, value: float, limit: float) -> str:
+    """The reason of an asset that ``rule`` (a ``FidelityRule``) filtered: 'rule: figure value op limit (option)'."""
+    op = "<" if rule.sense == "min" else ">"
+    return f"{rule.field}: {rule.figure} {value:.4f} {op} {limit} ({rule.option})"
 
 
 # --------------------------------------------------------------------------------------------- report
@@ -143,63 +143,3 @@ def format_filter_report(rows: list[dict]) -> str:
                    f"{r['assets']} | {r['removed_faces']:,} ({pct:.1f}%) | {fmt4(r['p10_face_recall'])} | "
                    f"{fmt4(r['p10_face_precision'])} |")
     return "\n".join(out)
-
-
-# --------------------------------------------------------------------------------------------- near-duplicates
-
-
-def is_near_duplicate_candidate(record: AssetRecord) -> bool:
-    """Whether the near-duplicate rule looks at an asset: ok (not an exact copy), with faces."""
-    return record.status == AssetStatus.OK and bool(record.n_faces)
-
-
-def near_duplicate_group(record: AssetRecord) -> str:
-    """The group an asset is compared within (``neardup.group_key`` of its face count)."""
-    from pipeline.geometry.neardup import group_key
-
-    return group_key(record.n_faces)
-
-
-def mark_near_duplicates(records: list[AssetRecord], load_mesh, index=None) -> list[AssetRecord]:
-    """The records, in their order, with later near-duplicate copies made ``duplicate``
-    (``duplicate_of``, ``similarity``, reason) and exact copies given similarity 1;
-    ``load_mesh(record) -> (vertices, faces)`` is called only for assets that share a group key.
-    ``index``: a ``neardup.NearDuplicateIndex`` that already saw some of the assets (a run decides
-    them while it normalizes; their answers are reused)."""
-    from pipeline.geometry.neardup import NearDuplicateIndex
-
-    # exact duplicates (same id or geometry hash) are copies with similarity 1
-    out = [replace(r, similarity=1.0) if r.status == AssetStatus.DUPLICATE and r.similarity is None else r
-           for r in records]
-    index = NearDuplicateIndex() if index is None else index
-    by_id = {r.asset_id: r for r in out}
-    candidates = [i for i in sorted(range(len(out)), key=lambda i: out[i].input_index)
-                  if is_near_duplicate_candidate(out[i])]
-    for i in candidates:
-        rec = out[i]
-        found = index.add(rec.asset_id, near_duplicate_group(rec), lambda rec=rec: load_mesh(rec))
-        if found is None:
-            continue
-        orig, s = by_id[found[0]], found[1]
-        out[i] = replace(rec, status=AssetStatus.DUPLICATE, duplicate_of=orig.asset_id, similarity=s,
-                         reason=f"near-duplicate (similarity {s:.4f}) of {orig.asset_id} ({orig.source})")
-    return _point_at_firsts(out)
-
-
-def _point_at_firsts(records: list[AssetRecord]) -> list[AssetRecord]:
-    """An exact copy of an asset that is itself a near-duplicate points at that asset's first.
-
-    Per duplicate asset id, the last record with that id is the one followed and updated."""
-    firsts = {r.asset_id for r in records if r.status != AssetStatus.DUPLICATE}
-    last = {r.asset_id: i for i, r in enumerate(records) if r.status == AssetStatus.DUPLICATE}
-    of = {a: records[i].duplicate_of for a, i in last.items()}  # the duplicate_of of each, as updated
-    out = list(records)
-    for a, i in last.items():
-        first, seen = of[a], set()
-        while first in of and first not in firsts and first not in seen:
-            seen.add(first)
-            first = of[first]
-        if first != of[a] and first:
-            out[i] = replace(out[i], reason=out[i].reason + f"; first copy {first}", duplicate_of=first)
-            of[a] = first
-    return out

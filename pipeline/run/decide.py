@@ -180,17 +180,17 @@ def _point_at_firsts(dec: Decisions, asset_id: pa.Array) -> None:
 def apply_fidelity_filters(dec: Decisions, figures: dict[str, np.ndarray], curation) -> None:
     """Make 'filtered' every ok row whose figure breaks a threshold of ``curation`` (the first rule
     broken names the reason); ``figures``: {figure: float array per row, NaN where none}."""
+    from pipeline.run.curate import fidelity_reason
+
     undecided = dec.status == OK
     for rule in FIDELITY_RULES:
-        name, figure, sense, option = rule
-        limit = getattr(curation, name)
+        limit = getattr(curation, rule.field)
         if limit is None:
             continue
-        values = figures[figure]
+        values = figures[rule.figure]
         with np.errstate(invalid="ignore"):
             broken = undecided & ~np.isnan(values) & rule.removes(values, limit)
-        op = "<" if sense == "min" else ">"
         for row in np.flatnonzero(broken).tolist():
-            dec.reason[row] = f"{name}: {figure} {float(values[row]):.4f} {op} {limit} ({option})"
+            dec.reason[row] = fidelity_reason(rule, float(values[row]), limit)
         dec.status[broken] = FILTERED
         undecided &= ~broken

@@ -11,7 +11,6 @@ import pytest
 from pipeline.format import layout
 from pipeline.format import schema as fmt
 from pipeline.io.inputs import AssetRef
-from pipeline.run.normalize import mark_duplicates
 from pipeline.run.records import FIELDS, INPUT_FIELDS, AssetRecord, from_input, with_columns
 from pipeline.run.workdir import Location, LogEntry, StageDir
 
@@ -68,16 +67,6 @@ def test_a_key_that_is_no_column_is_refused():
         with_columns(record, {"colour": "red"})
     with pytest.raises(dataclasses.FrozenInstanceError):
         record.status = "failed"
-
-
-def test_marking_duplicates_returns_new_records_in_the_same_order():
-    base = dict(source="s", path="p", license="", uid="", name="", status="ok", geometry_hash="g")
-    records = [AssetRecord(asset_id=a, input_index=i, **base) for i, a in ((2, "b"), (0, "a"), (1, "a"))]
-    marked = mark_duplicates(records)
-    assert [r.status for r in records] == ["ok"] * 3  # the input is left as it was
-    assert [(r.asset_id, r.input_index, r.status, r.duplicate_of) for r in marked] == [
-        ("b", 2, "duplicate", "a"), ("a", 0, "ok", ""), ("a", 1, "duplicate", "a")]
-    assert "cleaned geometry identical" in marked[0].reason and "same asset id" in marked[2].reason
 
 
 def test_log_entries_keep_the_on_disk_format_and_read_back(tmp_path):
