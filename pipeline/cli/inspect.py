@@ -42,7 +42,8 @@ def cmd_format(args) -> int:
 def cmd_oracle(args) -> int:
     from pipeline.eval.oracle import format_table, run_oracle
 
-    results, summary = run_oracle(args.dir, args.json, n_points=args.points, face_rule=args.face_rule)
+    results, summary = run_oracle(_dataset(args, args.dir), args.json, n_points=args.points,
+                                  face_rule=args.face_rule)
     print(format_table(results, summary))
     if args.json:
         print(f"wrote {args.json}")
@@ -120,6 +121,7 @@ def add_commands(sub) -> None:
     p.add_argument("--points", type=positive_int, default=100_000,
                    help="surface points per side for the distances (default 100k)")
     add_face_rule_option(p)
+    add_storage_options(p)
     p.set_defaults(func=cmd_oracle)
 
     p = sub.add_parser("filters",

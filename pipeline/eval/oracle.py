@@ -9,10 +9,8 @@ from __future__ import annotations
 
 import json
 import math
-import os
 
 import numpy as np
-import pyarrow.parquet as pq
 
 from pipeline.errors import AssetStatus
 from pipeline.eval.metrics import face_recall_precision, mesh_distance_metrics
@@ -47,15 +45,19 @@ def oracle_row(row: dict, n_points: int = 100_000, seed: int = 0, face_rule: str
     return out
 
 
-def run_oracle(out_dir: str, json_path: str | None = None, n_points: int = 100_000,
+def run_oracle(out_dir, json_path: str | None = None, n_points: int = 100_000,
                face_rule: str = DEFAULT_FACE_RULE) -> tuple[list[dict], dict]:
-    """Per-asset metrics for every sampled asset, and their means; optionally one JSON line each."""
-    records = [r for r in layout.read_assets(out_dir) if r["status"] == AssetStatus.OK and r.get("shard_file")]
+    """Per-asset metrics for every sampled asset, and their means; optionally one JSON line each.
+    ``out_dir``: a dataset folder, an fsspec URL or a ``Store`` (one on object storage)."""
+    from pipeline.format.storage import open_output
+
+    store = open_output(out_dir)
+    records = [r for r in layout.read_assets(store) if r["status"] == AssetStatus.OK and r.get("shard_file")]
     if not records:
-        raise ValueError(f"{out_dir} has no shard rows: run `lato shards` first")
+        raise ValueError(f"{store.url} has no shard rows: run `lato shards` first")
     results = []
     for shard in sorted({r["shard_file"] for r in records}):
-        table = pq.read_table(os.path.join(out_dir, shard))
+        table = store.read_table(shard)
         fmt.check_schema(table.schema, fmt.SHARD_SCHEMA, shard)
         for row in table.to_pylist():
             results.append(oracle_row(row, n_points=n_points, face_rule=face_rule))

@@ -155,8 +155,9 @@ class Store:
         raise NotImplementedError
 
     def version(self, rel: str) -> str | None:
-        """A token of the object's content that every rewrite changes (S3's ETag, GCS's generation);
-        None where the filesystem has none, or ``rel`` is missing (locally: a file is hashed instead)."""
+        """A token of the object's content that every rewrite changes (S3's ETag, GCS's generation; a
+        local file's size, modification and change times and inode); None where the filesystem has
+        none, or ``rel`` is missing."""
         return None
 
     def create_exclusive(self, rel: str, data: bytes) -> bool:
@@ -253,6 +254,15 @@ class LocalStore(Store):
 
     def makedirs(self, rel: str = "") -> None:
         os.makedirs(self.join(rel), exist_ok=True)
+
+    def version(self, rel: str) -> str | None:
+        """``stat:size:mtime_ns:ctime_ns:inode``: a rewrite, a rename over it or a copy changes it (the
+        change time cannot be set back), so an equal token is the same bytes without reading them."""
+        try:
+            st = os.stat(self.join(rel))
+        except OSError:
+            return None
+        return f"stat:{st.st_size}:{st.st_mtime_ns}:{st.st_ctime_ns}:{st.st_ino}"
 
     def parquet_file(self, rel: str, memory_map: bool = False):
         import pyarrow.parquet as pq

@@ -190,9 +190,10 @@ def pack_task(job: dict) -> dict:
     under the same uid is packed anew) and still has its checksum. ``content`` depends on what was
     computed, never on how the work was batched, so the manifest is the same on any cluster.
 
-    The checksum is read from the file, except on a store when the object's version (its ETag) is
-    the one recorded with that checksum when it was written (``job["version"]``, ``PACKED_FILE``):
-    then it is the same object and is not downloaded. The entry's ``_version`` is its version now.
+    The checksum is read from the file, except when the file's version (an object's ETag, a local
+    file's stat: ``Store.version``) is the one recorded with that checksum when it was written
+    (``job["version"]``, ``PACKED_FILE``): then it is the same file and is not read. The entry's
+    ``_version`` is its version now.
     """
     stage, row_group = job["stage"], job["row_group"]
     store, rel = job["store"], job["path"]
@@ -912,17 +913,15 @@ def _previous_files(out_dir: Store) -> dict:
 
 
 def _write_packed(out_dir: Store, files: dict) -> None:
-    """On a store: record each packed file's sha256 with its version (``PACKED_FILE``), so that the
-    next run need not download it to check it. Not part of the dataset; nothing locally."""
-    if out_dir.local:
-        return
+    """Record each packed file's sha256 with its version (``PACKED_FILE``: an object's ETag, a local
+    file's stat), so that the next run need not read it again to check it. Not part of the dataset."""
     packed = {f["path"]: {"sha256": f["sha256"], "version": f["_version"]}
               for group in files.values() for f in group if f.get("_version")}
     out_dir.write_bytes(layout.PACKED_FILE, json.dumps(packed, indent=1, sort_keys=True) + "\n")
 
 
 def _read_packed(out_dir: Store) -> dict:
-    if out_dir.local or not out_dir.exists(layout.PACKED_FILE):
+    if not out_dir.exists(layout.PACKED_FILE):
         return {}
     try:
         packed = json.loads(out_dir.read_bytes(layout.PACKED_FILE))

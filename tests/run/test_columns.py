@@ -122,3 +122,23 @@ def test_a_resume_decides_near_duplicates_without_loading_a_mesh_it_need_not_com
     assert len(loaded) == 2
     rows = pq.read_table(tmp_path / "out" / "assets.parquet").to_pylist()
     assert [r["status"] for r in rows] == ["ok", "duplicate", "ok"] and rows[1]["similarity"] >= 0.99
+
+
+def test_a_local_resume_reads_no_packed_file_back_unless_it_changed(tmp_path, monkeypatch):
+    from pipeline.format.storage import LocalStore
+
+    mesh = tmp_path / "t.obj"
+    mesh.write_text(TETRA.format(a=0.5, b=0.7))
+    out = tmp_path / "out"
+    run([str(mesh)], str(out), _config(), progress=False)
+    hashed = []
+    sha256 = LocalStore.sha256
+    monkeypatch.setattr(LocalStore, "sha256", lambda self, rel: hashed.append(rel) or sha256(self, rel))
+    run([str(mesh)], str(out), _config(), progress=False)
+    assert hashed == []
+    shard = next((out / "shards").iterdir())
+    shard.write_bytes(shard.read_bytes())  # the same bytes rewritten: another stat, hashed once, not repacked
+    before = json.loads((out / "manifest.json").read_text())["files"]
+    run([str(mesh)], str(out), _config(), progress=False)
+    assert hashed == [f"shards/{shard.name}"]
+    assert json.loads((out / "manifest.json").read_text())["files"] == before

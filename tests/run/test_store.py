@@ -2,8 +2,8 @@
 
 `lato shards --out s3://...` writes the same manifest, shards, meshes and assets as a run to a local
 folder; the work log is committed in segments there, so a driver killed with kill -9 resumes from the
-store without redoing committed assets; `lato verify`, `report`, `filters`, `attribution`, `show`, the
-loader and DuckDB read the store copy; the lock is an exclusive create; no secret is shown or kept.
+store without redoing committed assets; `lato verify`, `report`, `filters`, `attribution`, `show`,
+`oracle`, the loader and DuckDB read the store copy; the lock is an exclusive create; no secret is shown or kept.
 """
 
 import io
@@ -156,7 +156,7 @@ def test_verify_passes_on_the_store_and_names_a_corrupted_or_missing_object(endp
     assert f"s3://{BUCKET}/bad/{second['path']}: missing" in out
 
 
-def test_report_filters_attribution_show_and_the_loader_read_the_store(endpoint, local_run, s3_run, tmp_path,
+def test_report_filters_attribution_show_oracle_and_the_loader_read_the_store(endpoint, local_run, s3_run, tmp_path,
                                                                       capsys):
     import numpy as np
 
@@ -178,6 +178,10 @@ def test_report_filters_attribution_show_and_the_loader_read_the_store(endpoint,
     assert main(["show", str(local_run), ok[0]["asset_id"], "--npz", str(tmp_path / "l.npz")]) == 0
     remote, local = np.load(tmp_path / "s.npz"), np.load(tmp_path / "l.npz")
     assert remote.files == local.files and all(np.array_equal(remote[k], local[k]) for k in local.files)
+
+    assert main(["oracle", s3_run, "--points", "500", "--json", str(tmp_path / "s.jsonl"), *opts]) == 0
+    assert main(["oracle", str(local_run), "--points", "500", "--json", str(tmp_path / "l.jsonl")]) == 0
+    assert (tmp_path / "s.jsonl").read_bytes() == (tmp_path / "l.jsonl").read_bytes()
 
     from pipeline.loader import StreamingMeshDataset
 
