@@ -118,7 +118,7 @@ class Entries:
         done["keys"].append(pa.array([_key(h[0]) for h in heads], pa.binary()))
         done["status"].append(np.fromiter((self._status(h[1]) for h in heads), np.int16, len(heads)))
         done["piece"].append(np.fromiter((self._piece(h[2]) for h in heads), np.int32, len(heads)))
-        done["row"].append(np.fromiter((-1 if h[3] is None else h[3] for h in heads), np.int64, len(heads)))
+        done["row"].append(np.fromiter((-1 if h[3] is None else h[3] for h in heads), np.int32, len(heads)))
         done["offset"].append(starts[np.asarray(keep, np.int64)])
         done["source"].append(np.fromiter((source_hash(h[4]) for h in heads), np.uint64, len(heads)))
         if len(self.summary):
@@ -168,18 +168,21 @@ class Entries:
 
     def column(self, name: str):
         """Column ``name`` over every entry: ``keys`` and the summary fields as Arrow arrays; ``status``,
-        ``piece`` (ids: ``pieces``), ``row`` (-1: none), ``offset`` and ``source`` as numpy arrays."""
+        ``piece`` (ids: ``pieces``), ``row`` (-1: none), ``offset`` and ``source`` as numpy arrays.
+        The lines read and added so far are joined into one array (kept instead of the parts)."""
         if name not in self._cache:
             done, added = self._done[name], self._added[name]
             if name == "keys" or name in self.summary.names:
                 kind = pa.binary() if name == "keys" else self.summary.field(name).type
                 parts = [*done, pa.array(added, kind)] if added else done
-                self._cache[name] = pa.concat_arrays(parts) if parts else pa.array([], kind)
+                joined = pa.concat_arrays(parts) if parts else pa.array([], kind)
             else:
-                dtype = {"status": np.int16, "piece": np.int32, "row": np.int64, "offset": np.int64,
+                dtype = {"status": np.int16, "piece": np.int32, "row": np.int32, "offset": np.int64,
                          "source": np.uint64}[name]
                 parts = [*done, np.asarray(added, dtype)] if added else done
-                self._cache[name] = np.concatenate(parts).astype(dtype) if parts else np.zeros(0, dtype)
+                joined = np.concatenate(parts).astype(dtype, copy=False) if parts else np.zeros(0, dtype)
+            self._done[name], self._added[name] = [joined], []
+            self._cache[name] = joined
         return self._cache[name]
 
     @property

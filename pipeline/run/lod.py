@@ -31,8 +31,8 @@ committed to ``DIR/_work/lod-<hash>/log.jsonl`` once its task returned (its PLYs
 atomically before), keyed by the input's work key; the folder's hash covers the ``LodConfig`` (less
 the guards), this module's code and the libraries. The same command after Ctrl-C or ``kill -9``
 redoes only the inputs not committed, one whose file changed (a uid's entry records the file's
-``file_stamp``, as the normalize stage's does) and one whose variant file is gone; ``manifest.jsonl``
-and ``lod.jsonl`` are written, atomically, at the end.
+``file_stamp``, or an object's stamp, as the normalize stage's does) and one whose variant file is
+gone; ``manifest.jsonl`` and ``lod.jsonl`` are written, atomically, at the end.
 """
 
 from __future__ import annotations
@@ -55,7 +55,7 @@ from pipeline.io.inputs import AssetRef, expand_inputs, uid_problem
 from pipeline.run.guard import run_guarded
 from pipeline.run.normalize import NormalizeConfig, normalize_asset, preload
 from pipeline.run.runner import died_record, input_stamp, normalize_todo, run_stage
-from pipeline.run.workdir import LogEntry, StageDir, file_stamp
+from pipeline.run.workdir import LogEntry, StageDir
 
 __all__ = ["LOD_FILE", "SHARDS_MANIFEST", "LodConfig", "faces_uid", "is_level", "is_variant", "lod_asset", "run_lod",
            "variant_file", "variant_source", "variant_uid"]
@@ -190,7 +190,8 @@ def lod_task(batch: list[AssetRef], config: LodConfig, out_dir: str) -> list[Log
     preload()
     entries = []
     for ref in batch:
-        stamp = file_stamp(ref.path)  # before the read: a file changed while read gets a newer stamp
+        stamp = input_stamp(ref, config.normalize.storage_options)  # before the read: a file changed while read
+        # gets a newer stamp; an object named by URL its size and version (as the normalize stage)
         entries.append(LogEntry(ref.work_key, lod_asset(ref, config, out_dir), source=stamp))
     return entries
 
@@ -245,11 +246,12 @@ def stage_config(config: LodConfig) -> dict:
             "lod_code": _code_digest()}
 
 
-def _todo(stage: StageDir, refs: list[AssetRef], out_dir: str, retry_failed: bool) -> list[AssetRef]:
+def _todo(stage: StageDir, refs: list[AssetRef], out_dir: str, retry_failed: bool,
+          storage_options: dict | None = None) -> list[AssetRef]:
     """The inputs to run, in order: not committed, failed (with ``retry_failed``), committed from
-    another file than the one the input names now (as in the normalize stage), or committed with a
-    variant file that is gone."""
-    stale = {r.work_key for r in normalize_todo(stage, refs, retry_failed)}
+    another file than the one the input names now (as in the normalize stage; an object named by URL
+    by its stamp, read with fsspec's ``storage_options``), or committed with a variant file that is gone."""
+    stale = {r.work_key for r in normalize_todo(stage, refs, retry_failed, storage_options)}
 
     def files_gone(key: str) -> bool:
         return any(lv["file"] and not os.path.isfile(os.path.join(out_dir, lv["file"]))
@@ -279,10 +281,14 @@ def run_lod(inputs: list[str], out_dir: str, config: LodConfig, executor, progre
     remove_own_temporaries(out_dir)
     stage = StageDir(out_dir, STAGE, stage_config(config), schema=None)  # no pieces: the variants are PLY files
     stage.load()
-    distinct = list({r.work_key: r for r in reversed(refs)}.values())[::-1]
-    todo = _todo(stage, distinct, out_dir, retry_failed)
+    first: dict[str, AssetRef] = {}
+    for ref in refs:
+        first.setdefault(ref.work_key, ref)
+    distinct = list(first.values())  # each work key's first row, in input order
+    options = config.normalize.storage_options
+    todo = _todo(stage, distinct, out_dir, retry_failed, options)
     run_stage(executor, lod_task, todo, lambda r: r.work_key, stage, (config, out_dir), _died, STAGE, progress,
-               source_of=input_stamp)
+               source_of=lambda r: input_stamp(r, options))
     records = [rec for ref in refs for rec in _records(ref, stage.record(ref.work_key), out_dir)]
     records.sort(key=lambda r: (r["input_index"], is_level(r), -r["ratio"]))
     ok = [r for r in records if r["status"] == AssetStatus.OK]

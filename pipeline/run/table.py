@@ -14,13 +14,23 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
+from pipeline.format.ids import derive_asset_id
 from pipeline.format.schema import storable_text
 from pipeline.io.inputs import AssetRef, iter_inputs
 
 __all__ = ["InputTable", "key_bytes"]
 
-TEXT = ("asset_id", "path", "source", "license", "uid", "name", "error")
-CHUNK = 65536
+TEXT = ("path", "source", "license", "uid", "name", "error")  # ``asset_id`` follows from uid, path and error
+FEW = ("source", "license", "error")  # columns of few distinct values: dictionary-encoded
+CHUNK = 16384
+
+
+def ref_asset_id(fields: dict) -> str:
+    """An input's ``AssetRef.asset_id``, as ``pipeline.io.inputs`` derives it: from the uid (or the
+    error of an unusable input), '' until the task hashes the file."""
+    if fields["uid"] or fields["error"]:
+        return derive_asset_id(fields["uid"], path=fields["path"], unread="missing")
+    return ""
 
 
 def key_bytes(key: str) -> bytes:
@@ -62,6 +72,8 @@ class InputTable:
             flush()
         columns = {name: pa.concat_arrays(p) if p else pa.array([], pa.binary() if name == "work_key" else pa.string())
                    for name, p in parts.items()}
+        for name in FEW:
+            columns[name] = pc.dictionary_encode(columns[name])
         return cls(columns, odd)
 
     def __len__(self) -> int:
@@ -83,7 +95,8 @@ class InputTable:
             if row in self.odd:
                 out.append(self.odd[row])
             else:
-                out.append(AssetRef(input_index=row, work_key=keys[j], **{name: cols[name][j] for name in TEXT}))
+                fields = {name: cols[name][j] for name in TEXT}
+                out.append(AssetRef(input_index=row, work_key=keys[j], asset_id=ref_asset_id(fields), **fields))
         return out
 
     def ref(self, row: int) -> AssetRef:

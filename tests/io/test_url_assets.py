@@ -407,3 +407,22 @@ def test_lato_shards_reads_url_inputs_with_the_storage_options_file(store, tmp_p
     for root, _, files in os.walk(out):
         for name in files:
             assert SECRET.encode() not in open(os.path.join(root, name), "rb").read(), name
+
+
+def test_lod_resumes_url_inputs_without_reading_them_again(store, tmp_path, monkeypatch):
+    from pipeline.run import lod
+
+    options, client = store
+    client.upload_file(str(SAMPLE_CORPUS / "stl/trimesh_soup.stl"), BUCKET, "lod/a.stl")
+    manifest = _manifest(tmp_path / "m.jsonl", [("a.stl", "a-uid")], lambda k: f"s3://{BUCKET}/lod/{k}")
+    config = lod.LodConfig(ratios=(0.5,), normalize=NormalizeConfig(max_bytes=MAX_BYTES, timeout_s=60,
+                                                                     storage_options=options))
+    ran = []
+    task = lod.lod_task
+    monkeypatch.setattr(lod, "lod_task", lambda batch, *a: ran.extend(batch) or task(batch, *a))
+    first = lod.run_lod([manifest], str(tmp_path / "out"), config, LocalExecutor(), progress=False)
+    again = lod.run_lod([manifest], str(tmp_path / "out"), config, LocalExecutor(), progress=False)
+    assert len(ran) == 1 and again == first and any(r["status"] == "ok" for r in first)
+    client.upload_file(str(SAMPLE_CORPUS / "obj/trimesh_negative_indices.obj"), BUCKET, "lod/a.stl")  # changed
+    lod.run_lod([manifest], str(tmp_path / "out"), config, LocalExecutor(), progress=False)
+    assert len(ran) == 2
