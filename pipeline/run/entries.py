@@ -16,16 +16,39 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+from functools import lru_cache
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.json as pj
 
-__all__ = ["Entries", "source_hash", "records_table"]
+__all__ = ["Entries", "source_hash", "location_hashes", "records_table", "release_memory"]
 
 CHUNK_BYTES = 8 << 20  # the log is read this much at a time
 _JSON_BLOCK = 8 << 20
+
+
+def release_memory() -> None:
+    """Give the memory that Arrow's allocator and the C library's hold for freed buffers back to the
+    system: after a phase that built and dropped large temporaries (a chunk of the log, the arrays
+    joined from parts, a batch of records), so the driver's resident size is what it keeps, not what
+    it once held (glibc's ``malloc_trim``; elsewhere only Arrow's pool)."""
+    pa.default_memory_pool().release_unused()
+    trim = _malloc_trim()
+    if trim is not None:
+        trim(0)
+
+
+@lru_cache(maxsize=1)
+def _malloc_trim():
+    import ctypes
+    import ctypes.util
+
+    try:
+        return ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").malloc_trim
+    except (OSError, AttributeError):
+        return None
 
 
 def source_hash(source) -> int:
@@ -34,6 +57,17 @@ def source_hash(source) -> int:
         return 0
     blob = json.dumps(list(source)).encode("utf-8", "surrogatepass")
     return int.from_bytes(hashlib.blake2b(blob, digest_size=8).digest(), "little") or 1
+
+
+def location_hashes(piece_ids: np.ndarray, rows: np.ndarray, pieces: list) -> np.ndarray:
+    """``source_hash`` of each location ``(pieces[piece_ids[i]], rows[i])`` (row -1: None), as uint64."""
+    names = [json.dumps(p) for p in pieces]
+    blake2b = hashlib.blake2b
+    out = np.empty(len(rows), np.uint64)
+    for i, (p, r) in enumerate(zip(piece_ids.tolist(), rows.tolist())):
+        blob = f"[{names[p]}, {r if r >= 0 else 'null'}]".encode("utf-8", "surrogatepass")
+        out[i] = int.from_bytes(blake2b(blob, digest_size=8).digest(), "little") or 1
+    return out
 
 
 def records_table(blobs: list[bytes], schema: pa.Schema, ignore_other_keys: bool = False) -> pa.Table:
@@ -47,8 +81,9 @@ def records_table(blobs: list[bytes], schema: pa.Schema, ignore_other_keys: bool
     if len(schema):
         try:
             table = pj.read_json(io.BytesIO(b"\n".join(blobs)), read_options=pj.ReadOptions(block_size=_JSON_BLOCK),
-                                 parse_options=pj.ParseOptions(explicit_schema=schema, unexpected_field_behavior=(
-                                     "ignore" if ignore_other_keys else "error")))
+                                 parse_options=pj.ParseOptions(explicit_schema=_parseable(schema),
+                                                               unexpected_field_behavior=(
+                                                                   "ignore" if ignore_other_keys else "error")))
             if table.num_rows == len(blobs):
                 return table.select(schema.names).cast(schema)
         except (pa.ArrowInvalid, pa.ArrowTypeError, pa.ArrowNotImplementedError):
@@ -62,6 +97,12 @@ def records_table(blobs: list[bytes], schema: pa.Schema, ignore_other_keys: bool
     if not len(schema):
         return pa.table({"_": pa.nulls(len(rows))}).drop_columns(["_"])
     return pa.Table.from_pydict({f.name: [r.get(f.name) for r in rows] for f in schema}, schema=schema)
+
+
+def _parseable(schema: pa.Schema) -> pa.Schema:
+    """``schema`` as Arrow's JSON reader can fill it: fixed-size lists read as lists (then cast back)."""
+    return pa.schema([pa.field(f.name, pa.list_(f.type.value_type)) if pa.types.is_fixed_size_list(f.type) else f
+                      for f in schema])
 
 
 class Entries:
@@ -96,6 +137,10 @@ class Entries:
                 if cut:
                     self._read_lines(data[:cut], offset)
                     offset += cut
+        for name in self._done:
+            self.column(name)  # one array per column (the parts dropped)
+        self._cache.clear()
+        release_memory()
         return offset if rest else None
 
     def _read_lines(self, data: bytes, offset: int) -> None:

@@ -44,7 +44,7 @@ from pipeline.io.inputs import AssetRef
 from pipeline.io.remote import is_url, url_stamp, url_stamps
 from pipeline.run import decide
 from pipeline.run.curate import CurationConfig, licence_rule
-from pipeline.run.entries import source_hash
+from pipeline.run.entries import location_hashes, release_memory, source_hash
 from pipeline.run.executors import LocalExecutor, TaskDied
 from pipeline.run.guard import run_guarded
 from pipeline.run.normalize import NormalizeConfig, normalize_asset, preload
@@ -251,6 +251,9 @@ def run(inputs: list[str], out_dir: str | Store, config: RunConfig, executor=Non
     """
     executor = executor or LocalExecutor()
     started = time.perf_counter()
+    # the system allocator (trimmed after each phase: ``release_memory``) gives freed buffers back;
+    # Arrow's default pool keeps what its reader threads once held
+    pa.set_memory_pool(pa.system_memory_pool())
     table = expand_inputs(inputs, input_format)
     out_dir = open_output(out_dir, storage_options)
     prepare_out_dir(out_dir, writes_shards=config.sample is not None, force=force)
@@ -428,6 +431,8 @@ def decide_inputs(table: InputTable, norm_stage: StageDir, rules: list[str], ban
         extents = _extents(entries.column("extents").take(safe) if len(at) else pa.array([], pa.list_(pa.float64())))
         load = lambda row: fmt.decode_mesh_row(norm_stage.read_piece_row(entries.location_of(int(at[row]))))  # noqa: E731
         decide.mark_near_duplicates(dec, asset_id, table.column("source"), n_faces, extents, load, near)
+    del geometry
+    release_memory()
     return InputState(dec=dec, asset_id=asset_id, norm=entries, norm_entries=at)
 
 
@@ -712,19 +717,19 @@ def _run_sample(executor, state: InputState, ok: np.ndarray, norm_stage: StageDi
     stage.load()
     ids = state.asset_id.take(pa.array(ok, pa.int64()))
     mesh_at = state.norm_entries[ok]
-    todo = []
-    for start in range(0, len(ok), ASSEMBLE_ROWS):
-        part = slice(start, start + ASSEMBLE_ROWS)
-        part_ids = ids[part]
-        at = stage.entries.lookup(part_ids)
-        status, sources = stage.entries.column("status"), stage.entries.column("source")
-        failed = stage.entries.status_code(AssetStatus.FAILED)
-        for aid, e, m in zip(part_ids.to_pylist(), at.tolist(), mesh_at[part].tolist()):
-            location = state.norm.location_of(m)
-            if aid in sampled_early:
-                continue
-            if e < 0 or (retry_failed and status[e] == failed) or sources[e] != source_hash(location):
-                todo.append((aid, location))
+    norm = state.norm
+    now = location_hashes(norm.column("piece")[mesh_at], norm.column("row")[mesh_at], norm.pieces)
+    at = stage.entries.lookup(ids)
+    status, sources = stage.entries.column("status"), stage.entries.column("source")
+    done = np.flatnonzero(at >= 0)
+    needs = at < 0
+    needs[done] = sources[at[done]] != now[done]  # sampled from another normalized mesh: redo
+    failed = stage.entries.status_code(AssetStatus.FAILED)
+    if retry_failed and failed >= 0:
+        needs[done] |= status[at[done]] == failed
+    todo = [(aid, norm.location_of(int(m)))
+            for aid, m in zip(ids.filter(pa.array(needs)).to_pylist(), mesh_at[needs].tolist())
+            if aid not in sampled_early]
     run_stage(executor, sample_task, todo, lambda item: item[0], stage,
               (norm_stage, stage, config.sample, config.normalize), _sample_died, "sample", progress,
               source_of=lambda item: item[1])
@@ -748,6 +753,7 @@ def _run_sample(executor, state: InputState, ok: np.ndarray, norm_stage: StageDi
         values = pc.fill_null(values.cast(pa.float64()), float("nan")).to_numpy(zero_copy_only=False)
         figures[rule.figure] = np.where(per_row >= 0, values, np.nan)
     decide.apply_fidelity_filters(state.dec, figures, config.curation)
+    release_memory()
     return stage, len(todo) + len(sampled_early)
 
 
@@ -807,6 +813,8 @@ def assemble(state: InputState, table: InputTable, norm_stage: StageDir, sample_
         chunk = pa.Table.from_pydict(columns, schema=fmt.ASSETS_SCHEMA)
         writer.write(chunk)
         _tally(totals, chunk, status, file_of, hashes, a, b)
+        del chunk, columns, norm, sample
+        release_memory()
     totals.update({folder: [(names[folder][k], h) for k, h in enumerate(hashes[folder])] for folder, _ in packs})
     return totals
 

@@ -17,6 +17,7 @@ import pyarrow.compute as pc
 from pipeline.format.ids import derive_asset_id
 from pipeline.format.schema import storable_text
 from pipeline.io.inputs import AssetRef, iter_inputs
+from pipeline.run.entries import release_memory
 
 __all__ = ["InputTable", "key_bytes"]
 
@@ -74,6 +75,8 @@ class InputTable:
                    for name, p in parts.items()}
         for name in FEW:
             columns[name] = pc.dictionary_encode(columns[name])
+        parts.clear()
+        release_memory()
         return cls(columns, odd)
 
     def __len__(self) -> int:

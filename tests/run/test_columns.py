@@ -60,12 +60,16 @@ def test_the_index_finds_each_keys_last_line_and_keys_that_are_not_utf8(tmp_path
         {"n": 3, "status": "ok"}, {"n": None, "status": None}]
 
 
-def test_records_read_by_arrow_equal_pythons_reading():
+def test_records_read_by_arrow_equal_pythons_reading(monkeypatch):
     blobs = [json.dumps(r, sort_keys=True, separators=(",", ":")).encode() for r in (
         {"status": "ok", "asset_id": "a", "n_faces": 4, "surface_area": 1.25, "center": [0.1, -2e-308, 3.0],
          "is_watertight": True, "scale": float("nan"), "extents": [0.5, 0.75, 1.0]},
         {"status": "failed", "asset_id": "b", "reason": "r\tx\u00e9", "seconds": 3})]
-    fast = records_table(blobs, NORM_RECORD).to_pylist()
+    from pipeline.run import entries
+
+    with monkeypatch.context() as m:  # Arrow's reader reads them: Python's json is not asked
+        m.setattr(entries.json, "loads", lambda *a: pytest.fail("records read by Python's json"))
+        fast = records_table(blobs, NORM_RECORD).to_pylist()
     slow = pa.Table.from_pydict({f.name: [json.loads(b).get(f.name) for b in blobs] for f in NORM_RECORD},
                                 schema=NORM_RECORD).to_pylist()
     assert math.isnan(fast[0].pop("scale")) and math.isnan(slow[0].pop("scale"))
