@@ -53,19 +53,27 @@ def _first_rows(values: pa.Array) -> tuple[np.ndarray, np.ndarray]:
     return codes, first
 
 
-def mark_duplicates(dec: Decisions, asset_id: pa.Array, geometry: pa.Array, source: pa.Array) -> None:
+def mark_duplicates(dec: Decisions, asset_id: pa.Array, geometry: pa.Array, source: pa.Array,
+                    entry_of: np.ndarray | None = None) -> None:
     """Make 'duplicate' every row whose asset id, or (when ok) cleaned geometry, repeats an earlier
-    row's, naming that first row (``duplicate_of``, reason with its id and source)."""
+    row's, naming that first row (``duplicate_of``, reason with its id and source). ``geometry``:
+    per row, or with ``entry_of`` per committed entry (row r's is ``geometry[entry_of[r]]``: only the
+    candidates' are copied)."""
     n = len(dec.status)
     rows = np.arange(n)
+    entry_of = rows if entry_of is None else np.maximum(entry_of, 0)
     codes, first = _first_rows(asset_id)
     first_of = first[codes]
+    del codes
     by_id = np.flatnonzero(first_of != rows)
     has_geometry = pc.fill_null(pc.not_equal(geometry, ""), False).to_numpy(zero_copy_only=False)
-    cand = np.flatnonzero((first_of == rows) & (dec.status == OK) & has_geometry)
+    if len(has_geometry):
+        cand = np.flatnonzero((first_of == rows) & (dec.status == OK) & has_geometry[entry_of])
+    else:  # nothing committed (every input kept out by a licence rule)
+        cand = rows[:0]
     by_geometry, first_geometry = np.zeros(0, np.int64), np.zeros(0, np.int64)
     if len(cand):
-        gcodes, gfirst = _first_rows(geometry.take(pa.array(cand)))
+        gcodes, gfirst = _first_rows(geometry.take(pa.array(entry_of[cand])))
         later = np.flatnonzero(gfirst[gcodes] != np.arange(len(cand)))
         by_geometry, first_geometry = cand[later], cand[gfirst[gcodes[later]]]
     _mark(dec, by_id, first_of[by_id], "same asset id (identical bytes or repeated uid)", asset_id, source)

@@ -204,7 +204,7 @@ class Entries:
 
     @property
     def n_entries(self) -> int:
-        return sum(len(a) for a in self._done["keys"]) + len(self._added["keys"])
+        return sum(len(a) for a in self._done["status"]) + len(self._added["status"])
 
     @property
     def n_keys(self) -> int:
@@ -254,11 +254,22 @@ class Entries:
         n = self.n_entries
         if not n:
             return np.full(len(keys), -1, np.int64)
-        if "reversed" not in self._cache:
-            self._cache["reversed"] = self.column("keys").take(pa.array(np.arange(n - 1, -1, -1)))
-        found = pc.index_in(keys, value_set=self._cache["reversed"]).fill_null(-1).to_numpy(zero_copy_only=False)
+        latest_first = self.column("keys").take(pa.array(np.arange(n - 1, -1, -1)))  # the first match: the last line
+        found = pc.index_in(keys, value_set=latest_first).fill_null(-1).to_numpy(zero_copy_only=False)
+        del latest_first
         found = found.astype(np.int64)
         return np.where(found >= 0, n - 1 - found, -1)
+
+    def drop(self, *names: str) -> None:
+        """Forget the columns ``names`` (``keys`` or summary fields) once the driver no longer needs
+        them; ``lookup``, ``find`` and ``column`` of them raise KeyError after."""
+        for name in names:
+            self._done.pop(name, None)
+            self._added.pop(name, None)
+            self._cache.pop(name, None)
+        if "keys" in names:
+            self._latest = None
+        release_memory()
 
     def find(self, key: str) -> int:
         """The entry number of ``key``'s latest line, -1 when it has none."""

@@ -278,6 +278,7 @@ def run(inputs: list[str], out_dir: str | Store, config: RunConfig, executor=Non
     state = decide_inputs(table, norm_stage, rules, banned, near)
     ok = state.dec.rows(decide.OK)
     packs = [("meshes", _file_groups(state.sizes(ok, "mesh"), config.shard_bytes, layout.MESH_FILE, ok))]
+    norm_stage.entries.drop(*NORM_SUMMARY.names)  # what stays is what assets.parquet and the packed files need
     sample_stage = None
     if config.sample is not None:
         sample_stage, ran["sample tasks run"] = _run_sample(executor, state, ok, norm_stage, out_dir, config,
@@ -285,6 +286,7 @@ def run(inputs: list[str], out_dir: str | Store, config: RunConfig, executor=Non
         sampled = state.dec.rows(decide.OK)
         packs.append(("shards", _file_groups(state.sizes(sampled, "shard"), config.shard_bytes, layout.SHARD_FILE,
                                              sampled)))
+        sample_stage.entries.drop("keys", *SAMPLE_SUMMARY.names)
     writer = layout.AssetsWriter(out_dir)
     try:
         totals = assemble(state, table, norm_stage, sample_stage, packs, writer)
@@ -413,25 +415,29 @@ def decide_inputs(table: InputTable, norm_stage: StageDir, rules: list[str], ban
     safe = pa.array(np.maximum(at, 0), pa.int64())
     asset_id = entries.column("asset_id").take(safe) if len(at) else pa.array([], pa.string())
     banned_rows = np.flatnonzero(banned >= 0)
+    banned_refs = table.refs(banned_rows)
+    table.drop_keys()  # each column is dropped once no later step needs it: the driver's peak stays low
+    entries.drop("keys", "asset_id")
     if len(banned_rows):
         dec.status[banned_rows] = decide.FILTERED
-        refs = table.refs(banned_rows)
-        ids = [derive_asset_id(ref.asset_id, path=ref.path) for ref in refs]  # never read: no byte hash
+        ids = [derive_asset_id(ref.asset_id, path=ref.path) for ref in banned_refs]  # never read: no byte hash
         for row, rule in zip(banned_rows.tolist(), banned[banned_rows].tolist()):
             dec.reason[row] = rules[rule]
         mask = np.zeros(len(at), bool)
         mask[banned_rows] = True
         asset_id = pc.replace_with_mask(asset_id, pa.array(mask), pa.array(ids, pa.string()))
+    del banned_refs
     asset_id = pc.fill_null(asset_id, "")
-    geometry = entries.column("geometry_hash").take(safe) if len(at) else pa.array([], pa.string())
-    decide.mark_duplicates(dec, asset_id, geometry, table.column("source"))
+    decide.mark_duplicates(dec, asset_id, entries.column("geometry_hash"), table.column("source"), entry_of=at)
+    entries.drop("geometry_hash")
     if near is not None:
         n_faces = pc.fill_null(entries.column("n_faces").take(safe), -1).to_numpy(zero_copy_only=False) \
             if len(at) else np.zeros(0, np.int64)
         extents = _extents(entries.column("extents").take(safe) if len(at) else pa.array([], pa.list_(pa.float64())))
+        entries.drop("extents")
         load = lambda row: fmt.decode_mesh_row(norm_stage.read_piece_row(entries.location_of(int(at[row]))))  # noqa: E731
         decide.mark_near_duplicates(dec, asset_id, table.column("source"), n_faces, extents, load, near)
-    del geometry
+        del n_faces, extents
     release_memory()
     return InputState(dec=dec, asset_id=asset_id, norm=entries, norm_entries=at)
 

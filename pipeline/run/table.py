@@ -80,10 +80,15 @@ class InputTable:
         return cls(columns, odd)
 
     def __len__(self) -> int:
-        return len(self.columns["work_key"])
+        return len(self.columns["path"])
 
     def column(self, name: str) -> pa.Array:
         return self.columns[name]
+
+    def drop_keys(self) -> None:
+        """Forget the work keys once every lookup by them is done (``refs`` then raise KeyError)."""
+        self.columns.pop("work_key", None)
+        release_memory()
 
     def refs(self, rows) -> list[AssetRef]:
         """The ``AssetRef`` of each of ``rows`` (as the task reads it)."""
