@@ -38,7 +38,7 @@ import time
 import uuid
 
 from pipeline.format.outputs import LOCK_FILE, OutDirError
-from pipeline.format.storage import Store, is_url, open_output
+from pipeline.format.storage import Store, is_remote, open_output
 
 __all__ = ["LOCK_FILE", "LockError", "OutputLock", "lock_holder", "output_lock"]
 
@@ -95,7 +95,7 @@ class OutputLock:
         ``warn(text)`` gets the message of a stale lock taken over (default: stderr). ``folder`` may
         be an fsspec URL (``storage_options`` passed to fsspec) or a Store."""
         warn = warn or (lambda text: print(text, file=sys.stderr, flush=True))
-        if isinstance(folder, Store) or is_url(folder):
+        if isinstance(folder, Store) or is_remote(folder):
             return cls._acquire_store(open_output(folder, storage_options), command, warn)
         made, up = [], os.path.abspath(folder)
         while not os.path.exists(up) and os.path.dirname(up) != up:

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 from pipeline.errors import AssetStatus
 from pipeline.format.layout import ASSETS_FILE, MANIFEST_FILE
 from pipeline.format.schema import SCHEMA_VERSION
-from pipeline.format.storage import Store, is_url, open_output
+from pipeline.format.storage import Store, is_remote, open_output
 
 FORMAT = "lato-dataset"
 SUPPORTED_SCHEMA_VERSIONS = (SCHEMA_VERSION,)
@@ -80,7 +80,7 @@ class Manifest:
 
     @property
     def is_remote(self) -> bool:
-        return is_url(self.root)
+        return is_remote(self.root)
 
     def url(self, entry: FileEntry | str) -> str:
         """Path or URL of a file of this dataset (an entry, or a path relative to the manifest).
@@ -100,7 +100,7 @@ def confine(root: str, rel: str, where: str) -> str:
     why = _outside(rel)
     if why:
         raise ManifestError(f"{where}: file entry {rel!r} points outside the dataset folder ({why}); refused")
-    if is_url(root):
+    if is_remote(root):
         return posixpath.join(root, rel)
     path = os.path.join(root, rel)
     real_root = os.path.realpath(root)
@@ -122,7 +122,7 @@ def _outside(rel: str) -> str:
 
 
 def _read_text(location: str, storage_options: dict | None) -> str:
-    if is_url(location):
+    if is_remote(location):
         import fsspec
 
         with fsspec.open(location, "rt", **(storage_options or {})) as fh:
@@ -137,9 +137,9 @@ def _read_text(location: str, storage_options: dict | None) -> str:
 def _location(location: str | os.PathLike) -> str:
     """The manifest's own path or URL, given it or the dataset folder holding it."""
     location = os.fspath(location)
-    if is_url(location) and not location.endswith(".json"):
+    if is_remote(location) and not location.endswith(".json"):
         return posixpath.join(location, MANIFEST_FILE)
-    if not is_url(location) and os.path.isdir(location.removeprefix("file://")):
+    if not is_remote(location) and os.path.isdir(location.removeprefix("file://")):
         return os.path.join(location, MANIFEST_FILE)
     return location
 
@@ -187,7 +187,7 @@ def parse_manifest(data: dict, location: str) -> Manifest:
     files = data.get("files") or {}
     if not isinstance(files, dict) or not all(isinstance(files.get(k, []), list) for k in ("shards", "meshes")):
         raise ManifestError(f"{location}: 'files' is not an object of file lists")
-    root = posixpath.dirname(location) if is_url(location) else os.path.dirname(os.path.abspath(location.removeprefix("file://")))
+    root = posixpath.dirname(location) if is_remote(location) else os.path.dirname(os.path.abspath(location.removeprefix("file://")))
     return Manifest(
         location=location, root=root, schema_version=int(version), config=data.get("config") or {},
         config_hash=str(data.get("config_hash", "")), totals=data.get("totals") or {},

@@ -41,7 +41,7 @@ import re
 from dataclasses import dataclass
 
 from pipeline.format import layout
-from pipeline.format.storage import Store, is_url, mask_url, open_output
+from pipeline.format.storage import Store, is_remote, mask_url, open_output
 
 __all__ = ["KINDS", "LOCK_FILE", "OutDirError", "OutputKind", "check_output_file", "check_output_folder",
            "folder_kinds", "is_lock_name", "kind_of"]
@@ -147,7 +147,7 @@ def check_output_folder(out: str | Store, kind: OutputKind, label: str, *, input
     ``resume``: its ``--resume`` (a training run); ``trained``: the file whose presence means a
     trained model is there (default: any signature file of ``kind``), ``what`` names that model;
     ``walked``: folder inputs are searched for files of the kind the command writes. Reads only."""
-    if isinstance(out, Store) or is_url(out):
+    if isinstance(out, Store) or is_remote(out):
         _check_store_folder(open_output(out), kind, label, inputs=inputs, force=force)
         return
     if os.path.exists(out) and not os.path.isdir(out):
@@ -203,7 +203,7 @@ def check_output_file(path: str, label: str, *, inputs=(), option: str = "--out"
     """Raise OutDirError when ``label`` may not write the file ``path`` (given as ``option``): a URL
     (files are written locally), a folder, one of the command's ``inputs``, or a file of an output
     folder (see :data:`KINDS`). Reads only."""
-    if is_url(path):
+    if is_remote(path):
         raise OutDirError(f"{option} {mask_url(path)!r}: {label} writes a local file (give a local path; copy it "
                           "to object storage afterwards)")
     if os.path.isdir(path):

@@ -42,8 +42,8 @@ import tempfile
 import uuid
 from typing import NamedTuple
 
-__all__ = ["FsspecStore", "LocalStore", "Store", "as_store", "is_url", "mask_argv", "mask_secrets", "mask_url",
-           "open_output", "write_file_atomic"]
+__all__ = ["FsspecStore", "LocalStore", "Store", "as_store", "is_remote", "is_url", "mask_argv", "mask_secrets",
+           "mask_url", "open_output", "write_file_atomic"]
 
 TMP_MARK = ".tmp-"  # temporary names: f"{final name}{TMP_MARK}{8 hex digits}", renamed into place when complete
 _HASH_CHUNK = 1 << 20
@@ -54,10 +54,20 @@ _SECRET_KEY = re.compile(r"secret|token|passw|credential|private|signature|conne
 _USERINFO = re.compile(r"^([a-zA-Z][\w+.-]*://)([^/@:]*):([^/@]*)@")
 
 
-def is_url(location) -> bool:
-    """Whether ``location`` is an fsspec URL (``s3://...``); a ``file://`` URL is a local path."""
+_URL = re.compile(r"^[A-Za-z][A-Za-z0-9+.\-]*://")
+
+
+def is_url(path) -> bool:
+    """Whether ``path`` is a URL (``protocol://...``, ``file://`` included) rather than a file name:
+    an input asset named so is read through fsspec."""
+    return isinstance(path, str) and _URL.match(path) is not None
+
+
+def is_remote(location) -> bool:
+    """Whether ``location`` (a path, a URL or a ``Store``) is on another filesystem than the local
+    one: a URL other than ``file://``, which is a local path."""
     location = os.fspath(location) if not isinstance(location, Store) else location.url
-    return "://" in location and not location.startswith("file://")
+    return is_url(location) and not location.startswith("file://")
 
 
 def write_file_atomic(path: str, data: bytes | str) -> None:
@@ -474,7 +484,7 @@ def open_output(location: str | os.PathLike | Store, storage_options: dict | Non
     if isinstance(location, Store):
         return location
     location = os.fspath(location)
-    if is_url(location):
+    if is_remote(location):
         return FsspecStore(location, storage_options)
     return LocalStore(location)
 

@@ -11,26 +11,20 @@ own package (s3fs for ``s3://``, gcsfs for ``gs://``), are imported only when a 
 from __future__ import annotations
 
 import posixpath
-import re
 from concurrent.futures import ThreadPoolExecutor
 from typing import Callable
 from urllib.parse import quote, unquote, urlsplit
 
 from pipeline.errors import AssetError
+from pipeline.format.storage import is_url  # the one URL rule (re-exported: inputs name it from here)
 
 __all__ = ["is_url", "read_url", "url_folder", "url_inside", "url_stamp", "url_stamps"]
 
-_URL = re.compile(r"^[A-Za-z][A-Za-z0-9+.\-]*://")
 _CHUNK = 8 << 20
 STAMP_THREADS = 32  # metadata requests in flight at once when a resume checks many URLs
 # the metadata keys that change when an object's bytes change, in the order they are preferred
 _VERSION_KEYS = ("ETag", "etag", "md5Hash", "generation", "VersionId", "mtime", "LastModified", "Last-Modified",
                  "last_modified", "updated", "modified", "created")
-
-
-def is_url(path: str) -> bool:
-    """Whether ``path`` is a URL (``protocol://...``) rather than a local file name."""
-    return isinstance(path, str) and _URL.match(path) is not None
 
 
 def _split(url: str) -> tuple[str, str, bool]:

@@ -3,8 +3,9 @@
 ``normalize_asset`` never raises for a bad asset: the record's ``status`` (ok / failed / filtered)
 and ``reason`` say what happened. The task hashes the asset's bytes for its id (an asset named by a
 URL is fetched once, within the per-asset time limit, and parsed from those bytes); the heavy work
-runs under ``pipeline.guard`` so a hang or a memory blow-up ends this asset only. ``mark_duplicates`` runs over
-the records of a whole run, in input order, because "duplicate of the first" needs the global order.
+runs under ``pipeline.guard`` so a hang or a memory blow-up ends this asset only. Duplicates are
+decided by the driver over the whole run, in input order (``pipeline.run.decide``), because
+"duplicate of the first" needs the global order.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ import os
 import stat
 import threading
 import time
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, fields
 
 from pipeline.errors import AssetError, AssetStatus
 from pipeline.format.ids import derive_asset_id
@@ -25,7 +26,6 @@ from pipeline.io.inputs import AssetRef
 from pipeline.io.load import load_asset, load_bytes
 from pipeline.io.remote import is_url, read_url
 from pipeline.run.guard import GuardLimits, run_guarded
-from pipeline.run.records import AssetRecord
 from pipeline.run.topology import topology_stats
 
 
@@ -189,31 +189,3 @@ def _normalize_work(path: str, data: bytes | None, digest: str, config: Normaliz
     info["scale"] = mesh.scale
     info["geometry_hash"] = geometry_hash(mesh.vertices, mesh.faces)
     return info, mesh
-
-
-def mark_duplicates(records: list[AssetRecord]) -> list[AssetRecord]:
-    """The records, in their order, with every one whose id, or (when ok) geometry, repeats an
-    earlier one's in input order made 'duplicate' of that first one."""
-    out = list(records)
-    first_id: dict[str, AssetRecord] = {}
-    first_geom: dict[str, AssetRecord] = {}
-    for i in sorted(range(len(records)), key=lambda i: records[i].input_index):
-        rec = records[i]
-        earlier = first_id.get(rec.asset_id)
-        if earlier is not None:
-            out[i] = _as_duplicate(rec, earlier, "same asset id (identical bytes or repeated uid)")
-            continue
-        first_id[rec.asset_id] = rec
-        g = rec.geometry_hash
-        if rec.status != AssetStatus.OK or not g:
-            continue
-        if g in first_geom:
-            out[i] = _as_duplicate(rec, first_geom[g], "cleaned geometry identical")
-        else:
-            first_geom[g] = rec
-    return out
-
-
-def _as_duplicate(rec: AssetRecord, first: AssetRecord, why: str) -> AssetRecord:
-    return replace(rec, status=AssetStatus.DUPLICATE, duplicate_of=first.asset_id,
-                   reason=f"{why} to {first.asset_id} ({first.source})")
