@@ -6,9 +6,10 @@ scheduling of a 1,000,000-row input manifest.
 Writes a synthetic normalize-stage log of N committed assets (records shaped like real ones, one
 line each, appended by ``StageDir.append`` as the driver does, 64 assets per piece) into a
 temporary folder, then in a fresh child process times ``StageDir.load`` (the one-pass scan) and
-the "what is left to do" pass over N refs, and reports its peak RSS. Then, in another fresh child,
-expands an N-row JSONL manifest with uids (the driver reads no asset file and stats none) and
-batches it for scheduling. Targets: scan < 60 s, < 2 GB.
+the "what is left to do" lookup of N + 1,000 keys, and reports its peak RSS. Then, in another fresh
+child, expands an N-row JSONL manifest with uids into the driver's input table (the driver reads no
+asset file and stats none) and batches it for scheduling (each batch's refs built from the table).
+Targets: scan < 60 s, < 2 GB.
 """
 
 from __future__ import annotations
@@ -40,10 +41,13 @@ _RECORD = {  # a realistic normalize record (every assets.parquet column the sta
 
 def _stage(root: str):
     """The stage whose log is ``root/log.jsonl`` (no config, no pieces folder)."""
+    from pipeline.run.runner import NORM_SUMMARY
     from pipeline.run.workdir import LOG_FILE, StageDir
 
     stage = StageDir.__new__(StageDir)
-    stage.root, stage.log_path, stage._fh, stage._index = root, os.path.join(root, LOG_FILE), None, {}
+    stage.root, stage.log_path, stage._fh = root, os.path.join(root, LOG_FILE), None
+    stage.summary = NORM_SUMMARY  # the record fields the driver's index keeps, as a run's normalize stage
+    stage.load_empty()
     return stage
 
 
@@ -64,8 +68,11 @@ def scan(root: str, n: int) -> None:
     t = time.perf_counter()
     count = stage.load()
     t_scan = time.perf_counter() - t
+    import pyarrow as pa
+
     t = time.perf_counter()
-    todo = [k for k in (f"uid:objaverse-{i:08d}" for i in range(n + 1000)) if not stage.done(k)]
+    keys = pa.array([f"uid:objaverse-{i:08d}".encode() for i in range(n + 1000)], pa.binary())
+    todo = (stage.entries.lookup(keys) < 0).nonzero()[0]
     t_todo = time.perf_counter() - t
     use = resource.getrusage(resource.RUSAGE_SELF)
     print(f"resume scan: {count:,} committed assets in {t_scan:.1f} s; to-do pass over {n + 1000:,} refs "
@@ -74,19 +81,18 @@ def scan(root: str, n: int) -> None:
 
 
 def expand(manifest: str, n: int) -> None:
-    from pipeline.io.inputs import expand_inputs
-    from pipeline.run.runner import batch_size
+    from pipeline.run.runner import batch_size, expand_inputs
 
     t = time.perf_counter()
-    refs = expand_inputs([manifest])
+    table = expand_inputs([manifest])  # the driver's input table (columns, streamed in)
     t_expand = time.perf_counter() - t
     t = time.perf_counter()
-    distinct = list({r.work_key: r for r in reversed(refs)}.values())[::-1]
+    distinct = table.first_rows()
     size = batch_size(len(distinct), 2)
-    batches = [distinct[i:i + size] for i in range(0, len(distinct), size)]
+    batches = [table.refs(distinct[i:i + size]) for i in range(0, len(distinct), size)]
     t_sched = time.perf_counter() - t
     use = resource.getrusage(resource.RUSAGE_SELF)
-    print(f"manifest: {len(refs):,} rows expanded in {t_expand:.1f} s; {len(batches):,} batches of {size} "
+    print(f"manifest: {len(table):,} rows expanded in {t_expand:.1f} s; {len(batches):,} batches of {size} "
           f"scheduled in {t_sched:.1f} s; process CPU {use.ru_utime + use.ru_stime:.1f} s, "
           f"peak RSS {use.ru_maxrss / 2**10:,.0f} MiB")
 

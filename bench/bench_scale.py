@@ -433,13 +433,20 @@ class _PoolRows:
         return table.set_column(0, "asset_id", pa.array(self._ids, pa.string()))
 
 
-def _member_ids(stage, entries) -> list[str]:
-    """The asset ids of a packed file's members, from the stage's index (the sample stage is keyed by them)."""
-    import pyarrow as pa
+def _member_ids_class():
+    from pipeline.run import runner
 
-    column = "asset_id" if "asset_id" in stage.entries.summary.names else "keys"
-    ids = stage.entries.column(column).take(pa.array(entries)).to_pylist()
-    return [i.decode() if isinstance(i, bytes) else i for i in ids]
+    class MemberIds(runner._FileHash):
+        """A packed file's hashes that also keep its members' ids (for the first run's stand-in rows)."""
+
+        def __init__(self):
+            super().__init__()
+            self.ids = []
+
+        def add(self, asset_id, *rest):
+            self.ids.append(asset_id)
+            super().add(asset_id, *rest)
+    return MemberIds
 
 
 def _first_pool_row(stage, _cache={}):
@@ -465,10 +472,10 @@ def drive(p: dict, what: str, mode: str) -> dict:
     if what == "first":
         pack_task = runner.pack_task
         pack_jobs = runner._pack_jobs
+        runner._FileHash = _member_ids_class()
         runner.pack_task = lambda job: pack_task(dict(job, stage=_PoolRows(job["stage"], job["asset_ids"])))
-        runner._pack_jobs = lambda groups, hashed, at, stage, *a: [
-            dict(job, asset_ids=_member_ids(stage, at[rows])) for job, (_, rows) in
-            zip(pack_jobs(groups, hashed, at, stage, *a), groups)]
+        runner._pack_jobs = lambda groups, hashed, *a: [
+            dict(job, asset_ids=h.ids) for job, (_, h) in zip(pack_jobs(groups, hashed, *a), hashed)]
     phases = _phases(runner) if mode == "" and what != "first" else None
     before = _listed_files(p["run"])
     executor = make_executor(args.workers, args.scheduler, worker_setup=preload)
