@@ -18,8 +18,9 @@ input files' stamps still match; ``--fresh`` rebuilds it) and timed apart from t
   ``StageDir.write_piece``; the assets share a pool of 4,096 rows per stage (64 pieces of 64 rows;
   one row group per asset costs about 4 KB of Parquet metadata, so a row each would need 5 GB at
   1 M): an asset's mesh row is distinct from those of the other assets of its face count, with
-  bounding-box extents at least 0.01 apart, so the near-duplicate rule loads and compares meshes
-  as it would on real data and finds none. Shard rows are tiny (K = 16, R = 8, L = 1); the
+  bounding-box extents at least 0.01 apart (each normalize record carries its mesh row's extents,
+  as the normalize task records them), so the near-duplicate rule looks at every group as it would
+  on real data, finds no two extents close and loads no mesh. Shard rows are tiny (K = 16, R = 8, L = 1); the
   sample records carry the ``row_bytes`` of a K = 819,200 row (about 4.3 MB), so the packing cuts
   as many shard files as a real run's.
 
@@ -33,7 +34,8 @@ of a thread sampling psutil's RSS every 20 ms while ``run`` runs):
    the statuses and files are the same);
 2. the measured run: the no-op resume of the whole run (input expansion, both stages' resume scans,
    the stamp check of every input, duplicate, near-duplicate and fidelity decisions,
-   ``assets.parquet``, the reuse check of every packed file, ``manifest.json``).
+   ``assets.parquet``, the reuse check of every packed file (its stat against the one recorded in
+   ``_work/packed.json`` when it was written), ``manifest.json``).
 
 A normalize or sample task would mean the synthetic work is not seen as committed: the bench then
 stops (it never computes an asset). The measured run must also leave every packed file unrewritten
@@ -43,7 +45,7 @@ asset and peak RSS; with two or more N, a linear fit against N and its projectio
 loads no normalized mesh).
 Every measured run times the driver's steps (wrapped, not changed); ``--profile`` prints cProfile's top
 functions of the measured run, ``--memory`` the lines holding the most memory (tracemalloc) when
-``assets.parquet`` is written; each of these runs once more, after the measured run.
+``assets.parquet`` is assembled; each of these runs once more, after the measured run.
 """
 
 from __future__ import annotations
@@ -537,7 +539,7 @@ def drive(p: dict, what: str, mode: str) -> dict:
         import tracemalloc
 
         out["tracemalloc_peak_mib"] = round(tracemalloc.get_traced_memory()[1] / 2**20, 1)
-        out["top_lines_at_write_assets"] = [f"{s.size / 2**20:,.1f} MiB in {s.count:,} blocks: "
+        out["top_lines_at_assemble"] = [f"{s.size / 2**20:,.1f} MiB in {s.count:,} blocks: "
                                             f"{s.traceback[0].filename.replace(REPO + '/', '')}:"
                                             f"{s.traceback[0].lineno}" for s in top]
     return out
@@ -644,7 +646,7 @@ def main() -> None:
             if getattr(args, mode):
                 extra = _child(args, "resume", n, mode)
                 print(f"  {mode} (N = {n:,}, {extra['wall_s']} s wall with the instrument)")
-                for item in extra.get("top_lines_at_write_assets", []):
+                for item in extra.get("top_lines_at_assemble", []):
                     print(f"    {item}")
                 if mode == "memory":
                     print(f"    tracemalloc peak {extra['tracemalloc_peak_mib']:,} MiB")

@@ -146,3 +146,17 @@ def test_a_local_resume_reads_no_packed_file_back_unless_it_changed(tmp_path, mo
     run([str(mesh)], str(out), _config(), progress=False)
     assert hashed == [f"shards/{shard.name}"]
     assert json.loads((out / "manifest.json").read_text())["files"] == before
+
+
+def test_a_near_duplicate_is_decided_in_input_order_when_its_original_repeats(tmp_path):
+    # inputs a, a2 (a with noise below the tolerance), a again: a is the original and a2 its copy,
+    # as input order says (taking repeated inputs at their last row made a the copy of a2)
+    import pyarrow.parquet as pq
+
+    for name, (a, b) in {"a": (0.5, 0.7), "a2": (0.5001, 0.7001)}.items():
+        (tmp_path / f"{name}.obj").write_text(TETRA.format(a=a, b=b))
+    inputs = [str(tmp_path / n) for n in ("a.obj", "a2.obj", "a.obj")]
+    run(inputs, str(tmp_path / "out"), _config(), progress=False)
+    rows = pq.read_table(tmp_path / "out" / "assets.parquet").to_pylist()
+    assert [r["status"] for r in rows] == ["ok", "duplicate", "duplicate"]
+    assert rows[1]["duplicate_of"] == rows[0]["asset_id"] and rows[1]["reason"].startswith("near-duplicate")
