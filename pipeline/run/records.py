@@ -1,12 +1,12 @@
-"""The driver's per-asset record: one typed field per ``assets.parquet`` column.
+"""One ``assets.parquet`` row, typed, and the groups of its columns that each part of a run fills.
 
-``AssetRecord`` is the only place the driver names the columns: its fields are the columns of
-``pipeline.format.schema.ASSETS_SCHEMA``, in the schema's order and with matching types (a test
-checks both, so a column added to the schema and not here fails). The driver builds one per input
-asset from the input and the stages' committed records (``from_row``), derives new records from it
-(``dataclasses.replace``, through the small functions below and in ``normalize`` / ``curate``) and
-writes ``to_row()`` per asset. Its own bookkeeping (which committed work an asset is) stays beside
-the records, never in them.
+``AssetRecord`` has one field per column of ``pipeline.format.schema.ASSETS_SCHEMA``, in the
+schema's order and with matching types (a test checks both, so a column added to the schema and not
+here fails): the row as code that reads a finished run handles it (``curate.filter_report``). The
+driver itself never builds one per asset: it keeps columns (``pipeline.run.table``, ``entries``,
+``decide``) and assembles ``assets.parquet`` from the input's columns (``INPUT_FIELDS``), the
+normalize stage's records, the sample stage's (``SAMPLE_FIELDS``) and its decisions. A stage's
+record may also hold ``DRIVER_FIELDS``, which no column holds.
 
 The defaults are the values ``assets.parquet`` holds for a column no stage filled: '' for ``reason``,
 ``duplicate_of`` and ``mesh_file``, null for the rest.
@@ -18,9 +18,7 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any, Mapping
 
-from pipeline.format.schema import storable_text
-
-__all__ = ["AssetRecord", "INPUT_FIELDS", "SAMPLE_FIELDS", "DRIVER_FIELDS", "FIELDS", "from_input", "with_columns"]
+__all__ = ["AssetRecord", "INPUT_FIELDS", "SAMPLE_FIELDS", "DRIVER_FIELDS", "FIELDS"]
 
 INPUT_FIELDS = ("asset_id", "source", "path", "license", "uid", "name", "input_index")  # from the input (AssetRef)
 # the columns the sample stage's record sets (with ``status`` and ``reason`` when it failed)
@@ -116,19 +114,3 @@ def _check_columns(columns: Mapping[str, Any], asset_id) -> None:
     if unknown:
         raise ValueError(f"not assets.parquet columns: {sorted(unknown)} (asset {asset_id!r}); "
                          "add them to pipeline.format.schema and AssetRecord together")
-
-
-def with_columns(record: AssetRecord, columns: Mapping[str, Any]) -> AssetRecord:
-    """``record`` with the values of ``columns`` ({column: value}, e.g. a stage's committed record)
-    in place of its own. Raises ValueError naming any key that is no column."""
-    _check_columns(columns, record.asset_id)
-    return dataclasses.replace(record, **columns)
-
-
-def from_input(ref, columns: Mapping[str, Any]) -> AssetRecord:
-    """An input's record: its ``INPUT_FIELDS`` (from ``ref``, an ``AssetRef``), then ``columns``
-    (a stage's committed record: its ``asset_id`` wins over the ref's, which is '' until hashed)."""
-    fields = {k: getattr(ref, k) for k in INPUT_FIELDS}
-    fields.update({k: storable_text(v) for k, v in fields.items() if isinstance(v, str)})
-    return AssetRecord.from_row({**fields, **columns})
-

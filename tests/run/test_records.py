@@ -11,7 +11,7 @@ import pytest
 from pipeline.format import layout
 from pipeline.format import schema as fmt
 from pipeline.io.inputs import AssetRef
-from pipeline.run.records import FIELDS, INPUT_FIELDS, AssetRecord, from_input, with_columns
+from pipeline.run.records import FIELDS, INPUT_FIELDS, AssetRecord
 from pipeline.run.workdir import Location, LogEntry, StageDir
 
 _PYTHON_TYPE = {pa.string(): str, pa.int64(): int, pa.int32(): int, pa.float64(): float, pa.bool_(): bool}
@@ -54,7 +54,7 @@ def test_an_unfilled_column_is_written_as_a_column_dict_without_it_was(tmp_path)
     for n, columns in enumerate(sparse):
         as_dict = {**{k: getattr(ref, k) for k in INPUT_FIELDS}, **columns}
         layout.write_assets(str(tmp_path / f"dict{n}"), [dict(as_dict)])
-        layout.write_assets(str(tmp_path / f"record{n}"), [from_input(ref, columns).to_row()])
+        layout.write_assets(str(tmp_path / f"record{n}"), [AssetRecord.from_row(as_dict).to_row()])
         assert (tmp_path / f"dict{n}" / layout.ASSETS_FILE).read_bytes() == \
             (tmp_path / f"record{n}" / layout.ASSETS_FILE).read_bytes()
 
@@ -63,8 +63,6 @@ def test_a_key_that_is_no_column_is_refused():
     record = AssetRecord.from_row(_full_row(0))
     with pytest.raises(ValueError, match="not assets.parquet columns: \\['colour'\\]"):
         AssetRecord.from_row({**_full_row(0), "colour": "red"})
-    with pytest.raises(ValueError, match="colour"):
-        with_columns(record, {"colour": "red"})
     with pytest.raises(dataclasses.FrozenInstanceError):
         record.status = "failed"
 
