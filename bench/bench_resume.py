@@ -8,7 +8,8 @@ line each, appended by ``StageDir.append`` as the driver does, 64 assets per pie
 temporary folder, then in a fresh child process times ``StageDir.load`` (the one-pass scan) and
 the "what is left to do" lookup of N + 1,000 keys, and reports its peak RSS. Then, in another fresh
 child, expands an N-row JSONL manifest with uids into the driver's input table (the driver reads no
-asset file and stats none) and batches it for scheduling (each batch's refs built from the table).
+asset file and stats none) and makes its batches as the driver submits them (each batch's refs built
+from the table when taken).
 Targets: scan < 60 s, < 2 GB.
 """
 
@@ -81,7 +82,7 @@ def scan(root: str, n: int) -> None:
 
 
 def expand(manifest: str, n: int) -> None:
-    from pipeline.run.runner import batch_size, expand_inputs
+    from pipeline.run.runner import Batches, batch_size, expand_inputs
 
     t = time.perf_counter()
     table = expand_inputs([manifest])  # the driver's input table (columns, streamed in)
@@ -89,10 +90,11 @@ def expand(manifest: str, n: int) -> None:
     t = time.perf_counter()
     distinct = table.first_rows()
     size = batch_size(len(distinct), 2)
-    batches = [table.refs(distinct[i:i + size]) for i in range(0, len(distinct), size)]
+    batches = Batches(distinct, size, table.refs)  # as the driver submits them: each batch's refs made when taken
+    made = sum(1 for _ in batches)
     t_sched = time.perf_counter() - t
     use = resource.getrusage(resource.RUSAGE_SELF)
-    print(f"manifest: {len(table):,} rows expanded in {t_expand:.1f} s; {len(batches):,} batches of {size} "
+    print(f"manifest: {len(table):,} rows expanded in {t_expand:.1f} s; {made:,} batches of {size} "
           f"scheduled in {t_sched:.1f} s; process CPU {use.ru_utime + use.ru_stime:.1f} s, "
           f"peak RSS {use.ru_maxrss / 2**10:,.0f} MiB")
 

@@ -270,9 +270,9 @@ def run(inputs: list[str], out_dir: str | Store, config: RunConfig, executor=Non
         sampled_early = _normalize_then_sample(executor, table, first, banned, todo, norm_stage, out_dir, config,
                                                retry_failed, progress, near)
     elif len(todo):
-        run_stage(executor, normalize_task, table.refs(todo), lambda r: r.work_key, norm_stage,
+        run_stage(executor, normalize_task, todo, lambda r: r.work_key, norm_stage,
                   (norm_stage, config.normalize), died_record, "normalize", progress,
-                  source_of=lambda r: input_stamp(r, config.normalize.storage_options))
+                  source_of=lambda r: input_stamp(r, config.normalize.storage_options), make=table.refs)
     norm_stage.commit()  # on a store: the log's last segment (locally every entry is in the log already)
 
     state = decide_inputs(table, norm_stage, rules, banned, near)
@@ -473,9 +473,8 @@ def _normalize_then_sample(executor, table: InputTable, first: np.ndarray, banne
     sample_stage = StageDir(out_dir, "sample", config.sample_key(), fmt.SHARD_SCHEMA, upstream=norm_stage,
                             summary=SAMPLE_SUMMARY)
     sample_stage.load()
-    refs = table.refs(todo)
-    size = batch_size(len(refs), getattr(executor, "n_workers", 1))
-    jobs = deque(("normalize", refs[i:i + size]) for i in range(0, len(refs), size))
+    size = batch_size(len(todo), getattr(executor, "n_workers", 1))
+    jobs = deque(("normalize", todo[i:i + size]) for i in range(0, len(todo), size))  # rows: refs when submitted
     entries = norm_stage.entries
     committed = entries.lookup(table.column("work_key").take(pa.array(first, pa.int64())))
     pending = set(todo.tolist())  # committed work of a pending row, if any, is being redone
@@ -523,9 +522,15 @@ def _normalize_then_sample(executor, table: InputTable, first: np.ndarray, banne
     advance()
     norm_args = (norm_stage, config.normalize)
     sample_args = (norm_stage, sample_stage, config.sample, config.normalize)
-    total = len(refs)
+    def next_job():
+        if not jobs:
+            return None
+        kind, batch = jobs.popleft()
+        return kind, table.refs(batch) if isinstance(batch, np.ndarray) else batch
+
+    total = len(todo)
     with tqdm(total=total, desc="normalize + sample", unit="task", dynamic_ncols=True, disable=not progress) as bar:
-        for job, result in executor.map_dynamic(stage_job, lambda: jobs.popleft() if jobs else None, norm_args,
+        for job, result in executor.map_dynamic(stage_job, next_job, norm_args,
                                                 sample_args, key=lambda j: j[0][0] + name_hash(repr(j[1]))):
             kind, batch = job
             stage = norm_stage if kind == "normalize" else sample_stage
@@ -625,16 +630,34 @@ def batch_size(n_items: int, n_workers: int) -> int:
     return max(1, min(MAX_BATCH, n_items // (8 * max(n_workers, 1))))
 
 
+class Batches:
+    """``items`` (a sequence) cut into batches of ``size``, each made by ``make`` (e.g. input rows to
+    their ``AssetRef``s) only when the executor takes it: a million queued inputs hold no object each."""
+
+    def __init__(self, items, size: int, make=None):
+        self.items, self.size, self.make = items, size, make
+        self.total = len(items)
+
+    def __len__(self) -> int:
+        return -(-len(self.items) // self.size)
+
+    def __iter__(self):
+        for i in range(0, len(self.items), self.size):
+            part = self.items[i:i + self.size]
+            yield self.make(part) if self.make is not None else list(part)
+
+
 def run_stage(executor, fn, items, key_of, stage: StageDir, args: tuple, died, desc: str, progress: bool,
-               source_of=None) -> None:
+               source_of=None, make=None) -> None:
     """Run ``fn`` over ``items`` in batches and append each batch's entries to the stage's log.
 
-    A batch whose worker died is split and its items run alone, so only the asset that kills
-    workers ends failed (``died(item, reason)`` is its record, ``source_of(item)`` its entry's
-    source when given).
+    ``make(part of items)`` gives a batch's task items when ``items`` are not the items themselves
+    (input rows: made into refs as the batch is submitted). A batch whose worker died is split and
+    its items run alone, so only the asset that kills workers ends failed (``died(item, reason)`` is
+    its record, ``source_of(item)`` its entry's source when given).
     """
     size = batch_size(len(items), getattr(executor, "n_workers", 1))
-    batches = [items[i:i + size] for i in range(0, len(items), size)]
+    batches = Batches(items, size, make)
     while batches:
         retry = []
         for batch, result in _tasks(executor, fn, batches, *args, key=lambda b: name_hash("\n".join(map(key_of, b))),
@@ -686,7 +709,7 @@ def _tasks(executor, fn, items, *args, key, desc: str, progress: bool, unit: str
 
     ``size(item)`` is how many units (assets) an item holds; a result may be a list of log entries."""
     failed = 0
-    total = sum(size(i) for i in items)
+    total = items.total if isinstance(items, Batches) else sum(size(i) for i in items)
     with tqdm(total=total, desc=desc, unit=unit, dynamic_ncols=True, disable=not progress or not items) as bar:
         for item, result in executor.map_unordered(fn, items, *args, key=key):
             if isinstance(result, TaskDied):
