@@ -349,7 +349,7 @@ def normalize_todo_rows(stage: StageDir, table: InputTable, rows: np.ndarray, re
     status = entries.column("status")
     needs = at < 0
     if retry_failed and entries.status_code(AssetStatus.FAILED) >= 0:
-        needs |= (at >= 0) & (status[np.maximum(at, 0)] == entries.status_code(AssetStatus.FAILED))
+        needs |= (at >= 0) & (_take(status, at) == entries.status_code(AssetStatus.FAILED))
     check, check_at = rows[~needs], at[~needs]
     sources = entries.column("source")
     changed, refreshed = [], []
@@ -410,10 +410,9 @@ def decide_inputs(table: InputTable, norm_stage: StageDir, rules: list[str], ban
     if len(missing):
         raise RuntimeError(f"{len(missing)} inputs have no committed normalize entry (row {missing[0]})")
     status_code = np.array([decide.code(s) for s in entries.statuses] or [0], np.int8)
-    status = status_code[entries.column("status")[np.maximum(at, 0)]] if len(at) else np.zeros(0, np.int8)
+    status = status_code[_take(entries.column("status"), at)]  # a row without an entry: banned, set below
     dec = decide.Decisions(status.astype(np.int8))
-    safe = pa.array(np.maximum(at, 0), pa.int64())
-    asset_id = entries.column("asset_id").take(safe) if len(at) else pa.array([], pa.string())
+    asset_id = _take(entries.column("asset_id"), at)
     banned_rows = np.flatnonzero(banned >= 0)
     banned_refs = table.refs(banned_rows)
     table.drop_keys()  # each column is dropped once no later step needs it: the driver's peak stays low
@@ -431,15 +430,23 @@ def decide_inputs(table: InputTable, norm_stage: StageDir, rules: list[str], ban
     decide.mark_duplicates(dec, asset_id, entries.column("geometry_hash"), table.column("source"), entry_of=at)
     entries.drop("geometry_hash")
     if near is not None:
-        n_faces = pc.fill_null(entries.column("n_faces").take(safe), -1).to_numpy(zero_copy_only=False) \
-            if len(at) else np.zeros(0, np.int64)
-        extents = _extents(entries.column("extents").take(safe) if len(at) else pa.array([], pa.list_(pa.float64())))
+        n_faces = pc.fill_null(_take(entries.column("n_faces"), at), -1).to_numpy(zero_copy_only=False)
+        extents = _extents(_take(entries.column("extents"), at))
         entries.drop("extents")
         load = lambda row: fmt.decode_mesh_row(norm_stage.read_piece_row(entries.location_of(int(at[row]))))  # noqa: E731
         decide.mark_near_duplicates(dec, asset_id, table.column("source"), n_faces, extents, load, near)
         del n_faces, extents
     release_memory()
     return InputState(dec=dec, asset_id=asset_id, norm=entries, norm_entries=at)
+
+
+def _take(column, at: np.ndarray):
+    """``column`` (a numpy or Arrow array of a stage's entries) at the entry numbers ``at``; where
+    ``at`` is -1 (no entry) the first entry's value, or 0 / null when the stage has none."""
+    safe = np.maximum(at, 0)
+    if isinstance(column, np.ndarray):
+        return column[safe] if len(column) else np.zeros(len(at), column.dtype)
+    return column.take(pa.array(safe, pa.int64())) if len(column) else pa.nulls(len(at), column.type)
 
 
 def _extents(values: pa.Array) -> np.ndarray:
@@ -775,10 +782,9 @@ def _run_sample(executor, state: InputState, ok: np.ndarray, norm_stage: StageDi
     for row in failed.tolist():
         state.dec.reason[row] = stage.record_at(int(per_row[row])).get("reason", "")
     state.dec.status[failed] = decide.FAILED
-    safe = pa.array(np.maximum(per_row, 0), pa.int64())
     figures = {}
     for rule in FIDELITY_RULES:
-        values = entries.column(rule.figure).take(safe) if len(per_row) else pa.array([], pa.float64())
+        values = _take(entries.column(rule.figure), per_row)
         values = pc.fill_null(values.cast(pa.float64()), float("nan")).to_numpy(zero_copy_only=False)
         figures[rule.figure] = np.where(per_row >= 0, values, np.nan)
     decide.apply_fidelity_filters(state.dec, figures, config.curation)

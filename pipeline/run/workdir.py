@@ -304,7 +304,7 @@ class StageDir:
         import mmap
 
         offsets = self._entries.offsets(entries)
-        if not os.path.getsize(self.log_path):
+        if not os.path.exists(self.log_path) or not os.path.getsize(self.log_path):  # no entry committed
             return [b"{}"] * len(offsets)
         with open(self.log_path, "rb") as fh, mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) as mm:
             out = []

@@ -160,3 +160,20 @@ def test_a_near_duplicate_is_decided_in_input_order_when_its_original_repeats(tm
     rows = pq.read_table(tmp_path / "out" / "assets.parquet").to_pylist()
     assert [r["status"] for r in rows] == ["ok", "duplicate", "duplicate"]
     assert rows[1]["duplicate_of"] == rows[0]["asset_id"] and rows[1]["reason"].startswith("near-duplicate")
+
+
+@pytest.mark.parametrize("case", ["every input kept out by its licence", "every input failed"])
+def test_a_run_without_one_committed_or_ok_asset_writes_its_rows(tmp_path, case):
+    import pyarrow.parquet as pq
+
+    mesh = tmp_path / ("t.obj" if case.startswith("every input kept") else "bad.obj")
+    mesh.write_text(TETRA.format(a=0.5, b=0.7) if mesh.name == "t.obj" else "not a mesh\n")
+    manifest = tmp_path / "m.jsonl"
+    manifest.write_text(json.dumps({"path": str(mesh), "license": "by-nc"}) + "\n")
+    config = _config(licenses=("by",)) if mesh.name == "t.obj" else _config()
+    for _ in range(2):  # and its resume
+        summary = run([str(manifest)], str(tmp_path / "out"), config, progress=False)
+        rows = pq.read_table(tmp_path / "out" / "assets.parquet").to_pylist()
+        expect = "filtered" if mesh.name == "t.obj" else "failed"
+        assert summary.counts[expect] == 1 and [r["status"] for r in rows] == [expect]
+        assert json.loads((tmp_path / "out" / "manifest.json").read_text())["files"]["shards"] == []
