@@ -75,8 +75,13 @@ class NearDuplicateIndex:
     ``cache`` loaded meshes are kept."""
 
     def __init__(self, tolerance: float = DEFAULT_TOLERANCE, min_similarity: float = MIN_SIMILARITY,
-                 cache: int = 64):
+                 cache: int = 64, similarities: dict | None = None):
+        """``similarities``: {(key, key): similarity} of pairs compared before (``known``), by the
+        items' content keys (``add``'s ``key``, e.g. the cleaned geometry's hash): a pair found there
+        is not compared again, so its meshes are not loaded."""
         self.tolerance, self.min_similarity, self.cache = tolerance, min_similarity, cache
+        self.known: dict = dict(similarities or {})  # (key, key) sorted -> similarity; new pairs added
+        self._keys: dict = {}                   # item -> its content key, when given
         self._groups: dict[str, _Group] = {}
         self._loaders: dict = {}
         self._first: dict = {}                  # copy -> its first (not a copy)
@@ -84,11 +89,12 @@ class NearDuplicateIndex:
         self._meshes: dict = {}                 # loaded meshes, insertion-ordered (LRU)
         self._desc: dict = {}                   # descriptors given with ``add``, until used
 
-    def add(self, item, group: str, load, desc=None) -> tuple | None:
+    def add(self, item, group: str, load, desc=None, key=None) -> tuple | None:
         """(first, similarity) when ``item`` (``load() -> (vertices, faces)``) is a near-duplicate of
         an earlier item, else None. ``desc``: the item's ``descriptor`` when known (its mesh is then
-        loaded only to compare it with an earlier one whose descriptor is close). Adding an item
-        again returns its first answer."""
+        loaded only to compare it with an earlier one whose descriptor is close); ``key``: a key of
+        its content (two items of one key have the same mesh), for ``known``. Adding an item again
+        returns its first answer."""
         if item in self._result:
             return self._result[item]
         g = self._groups.setdefault(group, _Group())
@@ -96,6 +102,8 @@ class NearDuplicateIndex:
         result = None
         if desc is not None:
             self._desc[item] = np.asarray(desc, np.float64)
+        if key is not None:
+            self._keys[item] = key
         if g.ids:
             if len(g.ids) == 1:  # the group's first member waited for a second one to be looked at
                 g.desc[0] = self._descriptor(g.ids[0])
@@ -103,7 +111,7 @@ class NearDuplicateIndex:
             close = np.flatnonzero(np.abs(g.desc[:len(g.ids)] - d).max(1) <= self.tolerance)
             for pos in close:  # input order
                 other = g.ids[pos]
-                s = similarity(self._mesh(item), self._mesh(other), self.tolerance)
+                s = self._similarity(item, other)
                 if s >= self.min_similarity:
                     result = (self._first.get(other, other), s)
                     self._first[item] = result[0]
@@ -113,6 +121,16 @@ class NearDuplicateIndex:
             g.append(item, None)
         self._result[item] = result
         return result
+
+    def _similarity(self, item, other) -> float:
+        a, b = self._keys.get(item), self._keys.get(other)
+        pair = (min(a, b), max(a, b)) if a is not None and b is not None else None
+        if pair is not None and pair in self.known:
+            return self.known[pair]
+        s = similarity(self._mesh(item), self._mesh(other), self.tolerance)
+        if pair is not None:
+            self.known[pair] = s
+        return s
 
     def _descriptor(self, item) -> np.ndarray:
         d = self._desc.pop(item, None)

@@ -264,7 +264,7 @@ def run(inputs: list[str], out_dir: str | Store, config: RunConfig, executor=Non
     todo = normalize_todo_rows(norm_stage, table, first[banned[first] < 0], retry_failed,
                                config.normalize.storage_options)
     ran = {"normalize tasks run": len(todo)}
-    near = NearDuplicateIndex() if config.curation.near_duplicates else None
+    near = NearDuplicateIndex(similarities=read_similarities(norm_stage)) if config.curation.near_duplicates else None
     sampled_early: set[str] = set()
     if config.sample is not None and len(todo):
         sampled_early = _normalize_then_sample(executor, table, first, banned, todo, norm_stage, out_dir, config,
@@ -276,6 +276,8 @@ def run(inputs: list[str], out_dir: str | Store, config: RunConfig, executor=Non
     norm_stage.commit()  # on a store: the log's last segment (locally every entry is in the log already)
 
     state = decide_inputs(table, norm_stage, rules, banned, near)
+    if near is not None:
+        write_similarities(norm_stage, near)
     ok = state.dec.rows(decide.OK)
     packs = [("meshes", _file_groups(state.sizes(ok, "mesh"), config.shard_bytes, layout.MESH_FILE, ok))]
     norm_stage.entries.drop(*NORM_SUMMARY.names)  # what stays is what assets.parquet and the packed files need
@@ -428,14 +430,15 @@ def decide_inputs(table: InputTable, norm_stage: StageDir, rules: list[str], ban
     del banned_refs
     asset_id = pc.fill_null(asset_id, "")
     decide.mark_duplicates(dec, asset_id, entries.column("geometry_hash"), table.column("source"), entry_of=at)
-    entries.drop("geometry_hash")
     if near is not None:
         n_faces = pc.fill_null(_take(entries.column("n_faces"), at), -1).to_numpy(zero_copy_only=False)
         extents = _extents(_take(entries.column("extents"), at))
         entries.drop("extents")
         load = lambda row: fmt.decode_mesh_row(norm_stage.read_piece_row(entries.location_of(int(at[row]))))  # noqa: E731
-        decide.mark_near_duplicates(dec, asset_id, table.column("source"), n_faces, extents, load, near)
+        key = lambda row: entries.value_of("geometry_hash", int(at[row]))  # noqa: E731
+        decide.mark_near_duplicates(dec, asset_id, table.column("source"), n_faces, extents, load, near, key)
         del n_faces, extents
+    entries.drop("geometry_hash")
     release_memory()
     return InputState(dec=dec, asset_id=asset_id, norm=entries, norm_entries=at)
 
@@ -447,6 +450,32 @@ def _take(column, at: np.ndarray):
     if isinstance(column, np.ndarray):
         return column[safe] if len(column) else np.zeros(len(at), column.dtype)
     return column.take(pa.array(safe, pa.int64())) if len(column) else pa.nulls(len(at), column.type)
+
+
+SIMILARITIES_FILE = "similarities.json"  # in the normalize stage's folder: the near-duplicate pairs compared
+
+
+def read_similarities(norm_stage: StageDir) -> dict:
+    """{(geometry hash, geometry hash): similarity} of the pairs earlier runs compared (at this
+    tolerance), so a resume loads no mesh to compare them again; {} when none or unreadable."""
+    from pipeline.geometry.neardup import DEFAULT_TOLERANCE
+
+    store = norm_stage.store
+    try:
+        data = json.loads(store.read_bytes(SIMILARITIES_FILE)) if store.exists(SIMILARITIES_FILE) else {}
+        if data.get("tolerance") != DEFAULT_TOLERANCE:
+            return {}
+        return {(a, b): float(s) for a, b, s in data.get("pairs", [])}
+    except (OSError, ValueError, TypeError, AttributeError):
+        return {}
+
+
+def write_similarities(norm_stage: StageDir, near: NearDuplicateIndex) -> None:
+    """Keep the pairs ``near`` compared (``read_similarities``); nothing when none is new."""
+    if near.known == read_similarities(norm_stage):
+        return
+    pairs = sorted([a, b, s] for (a, b), s in near.known.items())
+    norm_stage.store.write_bytes(SIMILARITIES_FILE, json.dumps({"tolerance": near.tolerance, "pairs": pairs}) + "\n")
 
 
 def _extents(values: pa.Array) -> np.ndarray:
@@ -520,7 +549,7 @@ def _normalize_then_sample(executor, table: InputTable, first: np.ndarray, banne
                 continue
             seen_geometry.add(geometry)
             if near is not None and n_faces and \
-                    near.add(aid, group_key(n_faces), load(location), desc=extents) is not None:
+                    near.add(aid, group_key(n_faces), load(location), desc=extents, key=geometry) is not None:
                 continue
             if aid not in sampled and _needs_sample(sample_stage, aid, location, retry_failed):
                 sampled.add(aid)

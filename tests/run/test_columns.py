@@ -107,9 +107,9 @@ def test_a_repeated_input_is_decided_at_its_first_row(tmp_path):
         ("a", "ok", ""), ("b", "duplicate", "a"), ("a", "duplicate", "a")]
 
 
-def test_a_resume_decides_near_duplicates_without_loading_a_mesh_it_need_not_compare(tmp_path, monkeypatch):
+def test_a_resume_decides_near_duplicates_without_loading_a_mesh(tmp_path, monkeypatch):
     # three meshes of 4 faces: a, its copy with noise below the tolerance (a near-duplicate), and c of
-    # other extents; the resume loads only a and its copy (to compare them), never c
+    # other extents: c is never compared (its extents), the pair's similarity is kept from the first run
     import pyarrow.parquet as pq
 
     files = {"a": (0.5, 0.7), "a2": (0.5001, 0.7001), "c": (0.3, 0.9)}
@@ -123,9 +123,13 @@ def test_a_resume_decides_near_duplicates_without_loading_a_mesh_it_need_not_com
     monkeypatch.setattr(StageDir, "read_piece_row", lambda self, at: loaded.append(at) or read(self, at))
     again = run(inputs, str(tmp_path / "out"), _config(), progress=False)
     assert again.counts == first.counts and again.timing["normalize tasks run"] == 0
-    assert len(loaded) == 2
+    assert loaded == []
     rows = pq.read_table(tmp_path / "out" / "assets.parquet").to_pylist()
     assert [r["status"] for r in rows] == ["ok", "duplicate", "ok"] and rows[1]["similarity"] >= 0.99
+    for stage in (tmp_path / "out" / "_work").glob("normalize-*"):  # without the kept pairs: compared again
+        (stage / "similarities.json").unlink()
+    run(inputs, str(tmp_path / "out"), _config(), progress=False)
+    assert len(loaded) == 2 and pq.read_table(tmp_path / "out" / "assets.parquet").to_pylist() == rows
 
 
 def test_a_local_resume_reads_no_packed_file_back_unless_it_changed(tmp_path, monkeypatch):
