@@ -435,6 +435,60 @@ class _PoolRows:
         return table.set_column(0, "asset_id", pa.array(self._ids, pa.string()))
 
 
+def _fresh_folder(p: dict, config) -> str:
+    """An empty output folder for the fresh run whose stage folders hold the pool's pieces (hard links)."""
+    out = os.path.join(p["base"], "fresh_run")
+    shutil.rmtree(out, ignore_errors=True)
+    for stage in _stages(p["run"], config):
+        target = os.path.join(out, "_work", stage.name, "pieces")
+        os.makedirs(target)
+        for name in os.listdir(os.path.join(stage.root, "pieces")):
+            os.link(os.path.join(stage.root, "pieces", name), os.path.join(target, name))
+    return out
+
+
+def _stub_tasks(p: dict, config):
+    """Normalize and sample tasks that compute nothing: each input's entry is made from its row (the
+    real stage's record of a real file, its own asset id, a unique face count, so no two assets share a
+    near-duplicate group, and a geometry hash of its uid; a good file ok, the broken or a missing one
+    failed), pointing at a pool row. The driver's side of a fresh run is then all that costs."""
+    import hashlib
+
+    from pipeline.errors import AssetStatus
+    from pipeline.format import schema as fmt
+    from pipeline.geometry.neardup import descriptor
+    from pipeline.run.runner import input_stamp
+    from pipeline.run.workdir import Location, LogEntry
+
+    real = _real_records(p, config)
+    norm_stage, sample_stage = _stages(p["run"], config)
+    mesh_at = [Location(f"pieces/{name}", r) for name in sorted(os.listdir(os.path.join(norm_stage.root, "pieces")))
+               for r in range(PIECE_ROWS)]
+    shard_at = [Location(f"pieces/{name}", r) for name in sorted(os.listdir(os.path.join(sample_stage.root, "pieces")))
+                for r in range(PIECE_ROWS)]
+    extents = [descriptor(fmt.decode_mesh_row(norm_stage.read_piece_row(at))[0]).tolist() for at in mesh_at]
+    good = set(_input_files(p)[:N_FILES])
+
+    def normalize(batch, stage, normalize_config):
+        out = []
+        for ref in batch:
+            stamp = input_stamp(ref)
+            if ref.path not in good:
+                out.append(LogEntry(ref.work_key, dict(real["failed"], asset_id=ref.asset_id), source=stamp))
+                continue
+            m, nf = ref.input_index % len(mesh_at), 4 + ref.input_index
+            rec = dict(real["ok"], asset_id=ref.asset_id, n_faces=nf, raw_faces=nf, extents=extents[m],
+                       geometry_hash=hashlib.sha256(ref.uid.encode()).hexdigest())
+            out.append(LogEntry(ref.work_key, rec, *mesh_at[m], source=stamp))
+        return out
+
+    def sample(batch, meshes, stage, sample_config, normalize_config):
+        return [LogEntry(aid, dict(real["sample"], status=AssetStatus.OK, row_bytes=REAL_ROW_BYTES),
+                         *shard_at[int(hashlib.sha256(aid.encode()).hexdigest()[:8], 16) % len(shard_at)],
+                         source=at) for aid, at in batch]
+    return normalize, sample
+
+
 def _member_ids_class():
     from pipeline.run import runner
 
@@ -467,18 +521,21 @@ def drive(p: dict, what: str, mode: str) -> dict:
     from pipeline.run.normalize import preload
 
     # the first run only packs: no near-duplicate is in the data, so the statuses and files are the same
-    args = _args(p, near=what == "resume")
+    args = _args(p, near=what in ("resume", "fresh"))
     config = _config(args)
     runner.normalize_task = _no_compute("normalize task")
     runner.sample_task = _no_compute("sample task")
-    if what == "first":
+    if what == "fresh":
+        args.out = _fresh_folder(p, config)
+        runner.normalize_task, runner.sample_task = _stub_tasks(p, config)
+    if what in ("first", "fresh"):
         pack_task = runner.pack_task
         pack_jobs = runner._pack_jobs
         runner._FileHash = _member_ids_class()
         runner.pack_task = lambda job: pack_task(dict(job, stage=_PoolRows(job["stage"], job["asset_ids"])))
         runner._pack_jobs = lambda groups, hashed, *a: [
             dict(job, asset_ids=h.ids) for job, (_, h) in zip(pack_jobs(groups, hashed, *a), hashed)]
-    phases = _phases(runner) if mode == "" and what != "first" else None
+    phases = _phases(runner) if mode == "" and what not in ("first", "fresh") else None
     before = _listed_files(p["run"])
     executor = make_executor(args.workers, args.scheduler, worker_setup=preload)
     if mode == "memory":
@@ -520,8 +577,9 @@ def drive(p: dict, what: str, mode: str) -> dict:
            "load_before": [round(x, 2) for x in load0], "load_after": [round(x, 2) for x in os.getloadavg()],
            "tasks_run": {k: v for k, v in summary.timing.items() if k.endswith("tasks run")},
            "counts": {str(k): v for k, v in summary.counts.items()},
-           "files": sum(len(v) for v in _listed_files(p["run"]).values())}
-    if {k: v for k, v in out["counts"].items() if v} != {k: v for k, v in info["counts"].items() if v}:
+           "files": sum(len(v) for v in _listed_files(args.out if what == "fresh" else p["run"]).values())}
+    if what != "fresh" and {k: v for k, v in out["counts"].items() if v} != {k: v for k, v in info["counts"].items()
+                                                                          if v}:
         raise RuntimeError(f"bench: the run's status counts {out['counts']} are not the data's {info['counts']}")
     if what != "first":
         after = _listed_files(p["run"])
@@ -610,6 +668,8 @@ def main() -> None:
     parser.add_argument("--memory", action="store_true", help="also print tracemalloc's top lines (one more run)")
     parser.add_argument("--no-near-duplicates", action="store_true",
                         help="also measure the resume with lato's --no-near-duplicates (the driver loads no mesh)")
+    parser.add_argument("--fresh-run", action="store_true",
+                        help="also measure a fresh run into an empty folder, its tasks stubbed (they compute nothing)")
     parser.add_argument("--child", nargs=3, metavar=("WHAT", "N", "MODE"), help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
@@ -641,6 +701,10 @@ def main() -> None:
             r = _child(args, what, n)
             print(_line(r) + f"  [du {_du(p['base']) / 2**30:.2f} GiB]", flush=True)
             _print_phases(r["phases"], r["wall_s"])
+            results.append(r)
+        if args.fresh_run:
+            r = _child(args, "fresh", n)
+            print(_line(r) + f"; {r['files']:,} packed files", flush=True)
             results.append(r)
         for mode in ("profile", "memory"):
             if getattr(args, mode):

@@ -75,51 +75,58 @@ class NearDuplicateIndex:
     ``cache`` loaded meshes are kept."""
 
     def __init__(self, tolerance: float = DEFAULT_TOLERANCE, min_similarity: float = MIN_SIMILARITY,
-                 cache: int = 64, similarities: dict | None = None):
+                 cache: int = 64, similarities: dict | None = None, loader=None):
         """``similarities``: {(key, key): similarity} of pairs compared before (``known``), by the
         items' content keys (``add``'s ``key``, e.g. the cleaned geometry's hash): a pair found there
-        is not compared again, so its meshes are not loaded."""
+        is not compared again, so its meshes are not loaded. ``loader(load) -> (vertices, faces)``:
+        how ``add``'s ``load`` gives the mesh (without one, ``load`` is called: ``load()``); a
+        loader keeps one small value per item (a location) instead of a function."""
         self.tolerance, self.min_similarity, self.cache = tolerance, min_similarity, cache
         self.known: dict = dict(similarities or {})  # (key, key) sorted -> similarity; new pairs added
+        self.loader = loader
         self._keys: dict = {}                   # item -> its content key, when given
-        self._groups: dict[str, _Group] = {}
+        self._single: dict = {}                 # group -> its one item (a group of one holds no array)
+        self._groups: dict[str, _Group] = {}    # groups of two items or more
         self._loaders: dict = {}
         self._first: dict = {}                  # copy -> its first (not a copy)
-        self._result: dict = {}                 # item -> (first, similarity) or None
+        self._added: set = set()
+        self._result: dict = {}                 # item -> (first, similarity), for the copies
         self._meshes: dict = {}                 # loaded meshes, insertion-ordered (LRU)
-        self._desc: dict = {}                   # descriptors given with ``add``, until used
+        self._desc: dict = {}                   # descriptors given with ``add`` (24 bytes), until used
 
     def add(self, item, group: str, load, desc=None, key=None) -> tuple | None:
-        """(first, similarity) when ``item`` (``load() -> (vertices, faces)``) is a near-duplicate of
-        an earlier item, else None. ``desc``: the item's ``descriptor`` when known (its mesh is then
+        """(first, similarity) when ``item`` (``load``: see ``loader``) is a near-duplicate of an
+        earlier item, else None. ``desc``: the item's ``descriptor`` when known (its mesh is then
         loaded only to compare it with an earlier one whose descriptor is close); ``key``: a key of
         its content (two items of one key have the same mesh), for ``known``. Adding an item again
         returns its first answer."""
-        if item in self._result:
-            return self._result[item]
-        g = self._groups.setdefault(group, _Group())
+        if item in self._added:
+            return self._result.get(item)
+        self._added.add(item)
         self._loaders[item] = load
-        result = None
         if desc is not None:
-            self._desc[item] = np.asarray(desc, np.float64)
+            self._desc[item] = np.asarray(desc, np.float64).tobytes()
         if key is not None:
             self._keys[item] = key
-        if g.ids:
-            if len(g.ids) == 1:  # the group's first member waited for a second one to be looked at
-                g.desc[0] = self._descriptor(g.ids[0])
-            d = self._descriptor(item)
-            close = np.flatnonzero(np.abs(g.desc[:len(g.ids)] - d).max(1) <= self.tolerance)
-            for pos in close:  # input order
-                other = g.ids[pos]
-                s = self._similarity(item, other)
-                if s >= self.min_similarity:
-                    result = (self._first.get(other, other), s)
-                    self._first[item] = result[0]
-                    break
-            g.append(item, d)
-        else:
-            g.append(item, None)
-        self._result[item] = result
+        g = self._groups.get(group)
+        if g is None:
+            if group not in self._single:
+                self._single[group] = item  # the group's first member waits for a second one to be looked at
+                return None
+            g = self._groups[group] = _Group(self._single.pop(group))
+            g.desc[0] = self._descriptor(g.ids[0])
+        result = None
+        d = self._descriptor(item)
+        close = np.flatnonzero(np.abs(g.desc[:len(g.ids)] - d).max(1) <= self.tolerance)
+        for pos in close:  # input order
+            other = g.ids[pos]
+            s = self._similarity(item, other)
+            if s >= self.min_similarity:
+                result = (self._first.get(other, other), s)
+                self._first[item] = result[0]
+                self._result[item] = result
+                break
+        g.append(item, d)
         return result
 
     def _similarity(self, item, other) -> float:
@@ -134,12 +141,13 @@ class NearDuplicateIndex:
 
     def _descriptor(self, item) -> np.ndarray:
         d = self._desc.pop(item, None)
-        return descriptor(self._mesh(item)[0]) if d is None else d
+        return descriptor(self._mesh(item)[0]) if d is None else np.frombuffer(d, np.float64)
 
     def _mesh(self, item):
         mesh = self._meshes.pop(item, None)
         if mesh is None:
-            mesh = self._loaders[item]()
+            load = self._loaders[item]
+            mesh = self.loader(load) if self.loader is not None else load()
         self._meshes[item] = mesh
         while len(self._meshes) > self.cache:
             self._meshes.pop(next(iter(self._meshes)))
@@ -149,15 +157,16 @@ class NearDuplicateIndex:
 class _Group:
     """One group's items in input order and their descriptors (a growing (capacity, 3) array)."""
 
-    def __init__(self):
-        self.ids: list = []
+    __slots__ = ("ids", "desc")
+
+    def __init__(self, first):
+        self.ids: list = [first]
         self.desc = np.zeros((4, 3))
 
     def append(self, item, d) -> None:
         if len(self.ids) == len(self.desc):
             self.desc = np.concatenate([self.desc, np.zeros_like(self.desc)])
-        if d is not None:
-            self.desc[len(self.ids)] = d
+        self.desc[len(self.ids)] = d
         self.ids.append(item)
 
 

@@ -92,23 +92,24 @@ def _mark(dec: Decisions, rows: np.ndarray, firsts: np.ndarray, why: str, asset_
 
 
 def mark_near_duplicates(dec: Decisions, asset_id: pa.Array, source: pa.Array, n_faces: np.ndarray,
-                         extents: np.ndarray, load_mesh, index, key_of=None) -> None:
+                         extents: np.ndarray, load_of, index, key_of=None) -> None:
     """Make 'duplicate' every ok row that is a near-duplicate of an earlier one (``duplicate_of``,
     ``similarity``, reason) and give the exact copies similarity 1.
 
     ``n_faces`` (int, -1 unknown) and ``extents`` ((N, 3) descriptors, NaN where not recorded) per
-    row; ``load_mesh(row) -> (vertices, faces)``; ``index``: a ``neardup.NearDuplicateIndex`` (one a
+    row; ``load_of(row)``: the row's ``load`` for the index's ``add`` (its loader's argument, or a
+    function giving the mesh); ``index``: a ``neardup.NearDuplicateIndex`` (one a
     run fed while it normalized: its answers are reused); ``key_of(row)``: the row's content key
     for the index's known similarities (its geometry hash). Only the groups (``neardup.group_key``)
     that hold two descriptors within the index's tolerance, or a descriptor not recorded, are
     walked through the index, in input order; in the others no mesh is compared, so none is a copy."""
     for row in dec.rows(DUPLICATE).tolist():
         dec.similarity.setdefault(row, 1.0)
-    _mark_near(dec, asset_id, source, n_faces, extents, load_mesh, index, key_of)
+    _mark_near(dec, asset_id, source, n_faces, extents, load_of, index, key_of)
     _point_at_firsts(dec, asset_id)
 
 
-def _mark_near(dec: Decisions, asset_id, source, n_faces, extents, load_mesh, index, key_of) -> None:
+def _mark_near(dec: Decisions, asset_id, source, n_faces, extents, load_of, index, key_of) -> None:
     from pipeline.geometry.neardup import group_key
 
     cand = np.flatnonzero((dec.status == OK) & (n_faces > 0))
@@ -126,7 +127,7 @@ def _mark_near(dec: Decisions, asset_id, source, n_faces, extents, load_mesh, in
     for row in sorted(walk):  # input order: each decided once every earlier member of its group is in
         desc = extents[row]
         aid = asset_id[row].as_py()
-        found = index.add(aid, group_key(int(n_faces[row])), lambda row=row: load_mesh(row),
+        found = index.add(aid, group_key(int(n_faces[row])), load_of(row),
                           desc=None if np.isnan(desc).any() else desc, key=key_of(row) if key_of else None)
         if found is not None:
             found_rows.append((row, found))

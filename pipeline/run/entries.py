@@ -26,6 +26,8 @@ import pyarrow.json as pj
 __all__ = ["Entries", "source_hash", "location_hashes", "records_table", "release_memory"]
 
 CHUNK_BYTES = 8 << 20  # the log is read this much at a time
+FOLD_ENTRIES = 16384  # entries added (Python values) are moved into the arrays this many at a time
+_DTYPES = {"status": np.int16, "piece": np.int32, "row": np.int32, "offset": np.int64, "source": np.uint64}
 _JSON_BLOCK = 8 << 20
 
 
@@ -163,7 +165,7 @@ class Entries:
         done["keys"].append(pa.array([_key(h[0]) for h in heads], pa.binary()))
         done["status"].append(np.fromiter((self._status(h[1]) for h in heads), np.int16, len(heads)))
         done["piece"].append(np.fromiter((self._piece(h[2]) for h in heads), np.int32, len(heads)))
-        done["row"].append(np.fromiter((-1 if h[3] is None else h[3] for h in heads), np.int32, len(heads)))
+        done["row"].append(np.fromiter((-1 if h[3] is None else h[3] for h in heads), _DTYPES["row"], len(heads)))
         done["offset"].append(starts[np.asarray(keep, np.int64)])
         done["source"].append(np.fromiter((source_hash(h[4]) for h in heads), np.uint64, len(heads)))
         if len(self.summary):
@@ -187,6 +189,23 @@ class Entries:
         if self._latest is not None:
             self._latest[_key(key)] = self.n_entries - 1
         self._cache.clear()
+        if len(added["status"]) >= FOLD_ENTRIES:  # a fresh run appends a million: keep them in arrays
+            self._fold()
+
+    def _fold(self) -> None:
+        """Move the entries added so far from Python values into one more part of each column."""
+        for name, values in self._added.items():
+            if values:
+                self._done[name].append(self._array(name, values))
+                self._added[name] = []
+        self._cache.clear()
+
+    def _array(self, name: str, values: list):
+        if name == "keys":
+            return pa.array(values, pa.binary())
+        if name in self.summary.names:
+            return pa.array(values, self.summary.field(name).type)
+        return np.asarray(values, _DTYPES[name])
 
     def _status(self, status: str) -> int:
         if status not in self._status_id:
@@ -217,14 +236,12 @@ class Entries:
         The lines read and added so far are joined into one array (kept instead of the parts)."""
         if name not in self._cache:
             done, added = self._done[name], self._added[name]
+            parts = [*done, self._array(name, added)] if added else done
             if name == "keys" or name in self.summary.names:
                 kind = pa.binary() if name == "keys" else self.summary.field(name).type
-                parts = [*done, pa.array(added, kind)] if added else done
                 joined = pa.concat_arrays(parts) if parts else pa.array([], kind)
             else:
-                dtype = {"status": np.int16, "piece": np.int32, "row": np.int32, "offset": np.int64,
-                         "source": np.uint64}[name]
-                parts = [*done, np.asarray(added, dtype)] if added else done
+                dtype = _DTYPES[name]
                 joined = np.concatenate(parts).astype(dtype, copy=False) if parts else np.zeros(0, dtype)
             self._done[name], self._added[name] = [joined], []
             self._cache[name] = joined

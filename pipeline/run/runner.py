@@ -264,7 +264,10 @@ def run(inputs: list[str], out_dir: str | Store, config: RunConfig, executor=Non
     todo = normalize_todo_rows(norm_stage, table, first[banned[first] < 0], retry_failed,
                                config.normalize.storage_options)
     ran = {"normalize tasks run": len(todo)}
-    near = NearDuplicateIndex(similarities=read_similarities(norm_stage)) if config.curation.near_duplicates else None
+    near = None
+    if config.curation.near_duplicates:  # items: asset ids; ``load``: the normalized mesh's location
+        near = NearDuplicateIndex(similarities=read_similarities(norm_stage),
+                                  loader=lambda at: fmt.decode_mesh_row(norm_stage.read_piece_row(at)))
     sampled_early: set[str] = set()
     if config.sample is not None and len(todo):
         sampled_early = _normalize_then_sample(executor, table, first, banned, todo, norm_stage, out_dir, config,
@@ -434,9 +437,9 @@ def decide_inputs(table: InputTable, norm_stage: StageDir, rules: list[str], ban
         n_faces = pc.fill_null(_take(entries.column("n_faces"), at), -1).to_numpy(zero_copy_only=False)
         extents = _extents(_take(entries.column("extents"), at))
         entries.drop("extents")
-        load = lambda row: fmt.decode_mesh_row(norm_stage.read_piece_row(entries.location_of(int(at[row]))))  # noqa: E731
+        location = lambda row: entries.location_of(int(at[row]))  # noqa: E731
         key = lambda row: entries.value_of("geometry_hash", int(at[row]))  # noqa: E731
-        decide.mark_near_duplicates(dec, asset_id, table.column("source"), n_faces, extents, load, near, key)
+        decide.mark_near_duplicates(dec, asset_id, table.column("source"), n_faces, extents, location, near, key)
         del n_faces, extents
     entries.drop("geometry_hash")
     release_memory()
@@ -529,9 +532,6 @@ def _normalize_then_sample(executor, table: InputTable, first: np.ndarray, banne
         return (entries.value_of("asset_id", at), entries.status_of(at), entries.value_of("geometry_hash", at),
                 entries.value_of("n_faces", at), entries.value_of("extents", at), entries.location_of(at))
 
-    def load(location):
-        return lambda: fmt.decode_mesh_row(norm_stage.read_piece_row(location))
-
     def advance() -> None:
         while state["prefix"] < len(first):
             i = state["prefix"]
@@ -549,7 +549,7 @@ def _normalize_then_sample(executor, table: InputTable, first: np.ndarray, banne
                 continue
             seen_geometry.add(geometry)
             if near is not None and n_faces and \
-                    near.add(aid, group_key(n_faces), load(location), desc=extents, key=geometry) is not None:
+                    near.add(aid, group_key(n_faces), location, desc=extents, key=geometry) is not None:
                 continue
             if aid not in sampled and _needs_sample(sample_stage, aid, location, retry_failed):
                 sampled.add(aid)
