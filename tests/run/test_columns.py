@@ -181,3 +181,30 @@ def test_a_run_without_one_committed_or_ok_asset_writes_its_rows(tmp_path, case)
         expect = "filtered" if mesh.name == "t.obj" else "failed"
         assert summary.counts[expect] == 1 and [r["status"] for r in rows] == [expect]
         assert json.loads((tmp_path / "out" / "manifest.json").read_text())["files"]["shards"] == []
+
+
+def test_entries_added_in_many_folds_read_back_as_one(monkeypatch):
+    from pipeline.run import entries as entries_module
+
+    monkeypatch.setattr(entries_module, "FOLD_ENTRIES", 2)
+    e = Entries(pa.schema([("n", pa.int64())]))
+    for i in range(5):
+        e.add(f"k{i % 4}", {"status": "ok" if i % 2 else "failed", "n": i}, f"p{i}", i, 10 * i, ("s", i))
+    assert e.n_entries == 5 and e.n_keys == 4
+    assert e.lookup(pa.array([b"k0", b"k3", b"k9"])).tolist() == [4, 3, -1]
+    assert e.column("n").to_pylist() == [0, 1, 2, 3, 4] and e.value_of("n", 3) == 3
+    assert e.status_of(4) == "failed" and e.location_of(4) == ("p4", 4) and e.offset_of(2) == 20
+
+
+def test_the_near_duplicate_index_with_a_loader_keeps_locations_not_functions():
+    from pipeline.geometry.neardup import NearDuplicateIndex
+
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 0.5, 0], [0, 0, 0.7]], float)
+    f = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
+    meshes = {"a": (v, f), "b": (v + 1e-4, f), "c": (v * [1, 0.6, 1], f)}
+    loaded = []
+    index = NearDuplicateIndex(loader=lambda at: loaded.append(at) or meshes[at])
+    assert index.add("a", "f4", "a") is None and loaded == []  # alone in its group: not loaded
+    assert index.add("c", "f4", "c") is None  # other extents
+    assert index.add("b", "f4", "b")[0] == "a" and index.add("b", "f4", "b")[0] == "a"
+    assert index.add("a", "f4", "a") is None and sorted(set(loaded)) == ["a", "b", "c"]
