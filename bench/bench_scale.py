@@ -2,6 +2,7 @@
 with the in-process executor of ``--workers 0``) resumed over N synthetic committed assets.
 
     .venv/bin/python bench/bench_scale.py [--n 100000 1000000] [--fresh] [--profile] [--memory] [--no-near-duplicates]
+                                          [--fresh-run]
 
 Per N, a folder ``out/bench_scale/N/`` is written once (reused while the stage folders' names and the
 input files' stamps still match; ``--fresh`` rebuilds it) and timed apart from the driver:
@@ -42,7 +43,11 @@ stops (it never computes an asset). The measured run must also leave every packe
 and give the status counts the data was made with. Prints, per N, wall and CPU seconds, seconds per
 asset and peak RSS; with two or more N, a linear fit against N and its projection to 10 M.
 ``--no-near-duplicates`` also measures the resume with lato's ``--no-near-duplicates`` (the driver then
-loads no normalized mesh).
+loads no normalized mesh). ``--fresh-run`` also measures a run over the same manifest into an empty
+folder with stubbed tasks (``_stub_tasks``: each entry made from its input row, no file read, no
+sample computed; face counts drawn as the generator's, no two extents close within a group): the
+driver's side of a first run, with the overlapped normalize + sample queue, its early duplicate
+decisions and the near-duplicate index fed asset by asset, the packing and ``assets.parquet``.
 Every measured run times the driver's steps (wrapped, not changed); ``--profile`` prints cProfile's top
 functions of the measured run, ``--memory`` the lines holding the most memory (tracemalloc) when
 ``assets.parquet`` is assembled; each of these runs once more, after the measured run.
@@ -449,9 +454,11 @@ def _fresh_folder(p: dict, config) -> str:
 
 def _stub_tasks(p: dict, config):
     """Normalize and sample tasks that compute nothing: each input's entry is made from its row (the
-    real stage's record of a real file, its own asset id, a unique face count, so no two assets share a
-    near-duplicate group, and a geometry hash of its uid; a good file ok, the broken or a missing one
-    failed), pointing at a pool row. The driver's side of a fresh run is then all that costs."""
+    real stage's record of a real file, its own asset id, a face count drawn as the generator draws
+    them, the pool mesh of its rank among the rows of that face count, so that no two extents in a
+    group are close, and a geometry hash of its uid; a good file ok, the broken or a missing one
+    failed), pointing at a pool row. The driver's side of a fresh run is then all that costs (the
+    per-row face counts and ranks, 16 bytes a row, are the stub's)."""
     import hashlib
 
     from pipeline.errors import AssetStatus
@@ -468,6 +475,12 @@ def _stub_tasks(p: dict, config):
                 for r in range(PIECE_ROWS)]
     extents = [descriptor(fmt.decode_mesh_row(norm_stage.read_piece_row(at))[0]).tolist() for at in mesh_at]
     good = set(_input_files(p)[:N_FILES])
+    import numpy as np
+
+    with open(p["ready"]) as fh:
+        n = json.load(fh)["n"]
+    faces = np.clip(np.random.default_rng(SEED).lognormal(np.log(8000), 1.3, n), 4, 2_000_000).astype(np.int64)
+    rank = _rank_in_group(faces)
 
     def normalize(batch, stage, normalize_config):
         out = []
@@ -476,7 +489,7 @@ def _stub_tasks(p: dict, config):
             if ref.path not in good:
                 out.append(LogEntry(ref.work_key, dict(real["failed"], asset_id=ref.asset_id), source=stamp))
                 continue
-            m, nf = ref.input_index % len(mesh_at), 4 + ref.input_index
+            m, nf = int(rank[ref.input_index]) % len(mesh_at), int(faces[ref.input_index])
             rec = dict(real["ok"], asset_id=ref.asset_id, n_faces=nf, raw_faces=nf, extents=extents[m],
                        geometry_hash=hashlib.sha256(ref.uid.encode()).hexdigest())
             out.append(LogEntry(ref.work_key, rec, *mesh_at[m], source=stamp))
@@ -535,7 +548,7 @@ def drive(p: dict, what: str, mode: str) -> dict:
         runner.pack_task = lambda job: pack_task(dict(job, stage=_PoolRows(job["stage"], job["asset_ids"])))
         runner._pack_jobs = lambda groups, hashed, *a: [
             dict(job, asset_ids=h.ids) for job, (_, h) in zip(pack_jobs(groups, hashed, *a), hashed)]
-    phases = _phases(runner) if mode == "" and what not in ("first", "fresh") else None
+    phases = _phases(runner) if mode == "" and what != "first" else None
     before = _listed_files(p["run"])
     executor = make_executor(args.workers, args.scheduler, worker_setup=preload)
     if mode == "memory":
@@ -705,6 +718,7 @@ def main() -> None:
         if args.fresh_run:
             r = _child(args, "fresh", n)
             print(_line(r) + f"; {r['files']:,} packed files", flush=True)
+            _print_phases(r["phases"], r["wall_s"])
             results.append(r)
         for mode in ("profile", "memory"):
             if getattr(args, mode):

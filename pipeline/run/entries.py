@@ -199,6 +199,7 @@ class Entries:
                 self._done[name].append(self._array(name, values))
                 self._added[name] = []
         self._cache.clear()
+        release_memory()
 
     def _array(self, name: str, values: list):
         if name == "keys":

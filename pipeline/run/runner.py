@@ -591,6 +591,7 @@ def _normalize_then_sample(executor, table: InputTable, first: np.ndarray, banne
                 bar.total = total = total + 1
                 bar.update(1)
     sample_stage.close()
+    release_memory()
     return sampled
 
 
@@ -974,6 +975,7 @@ def _run_packs(executor, packs: list[tuple[str, list[dict]]], progress: bool) ->
         if isinstance(info, TaskDied):
             raise RuntimeError(f"packing {job['path']} failed: {info.reason}")
         done[job["path"]] = info
+    release_memory()
     return {folder: [done[j["path"]] for j in js] for folder, js in packs}
 
 
