@@ -81,3 +81,14 @@ def load_normalized(path):
     lo, hi = v.min(0), v.max(0)
     v = ((v - (lo + hi) / 2) / (hi - lo).max()).astype(np.float32)
     return np.ascontiguousarray(v), np.ascontiguousarray(m.faces, dtype=np.int64)
+
+
+def kill_process_groups(procs) -> None:
+    """SIGKILL the process group of each of ``procs`` (started with ``start_new_session``), last first."""
+    import signal
+
+    for p in procs[::-1]:
+        try:
+            os.killpg(p.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass

@@ -162,12 +162,12 @@ class Entries:
         if not heads:
             return
         done = self._done
-        done["keys"].append(pa.array([_key(h[0]) for h in heads], pa.binary()))
-        done["status"].append(np.fromiter((self._status(h[1]) for h in heads), np.int16, len(heads)))
-        done["piece"].append(np.fromiter((self._piece(h[2]) for h in heads), np.int32, len(heads)))
-        done["row"].append(np.fromiter((-1 if h[3] is None else h[3] for h in heads), _DTYPES["row"], len(heads)))
+        done["keys"].append(self._array("keys", [_key(h[0]) for h in heads]))
+        done["status"].append(self._array("status", [self._status(h[1]) for h in heads]))
+        done["piece"].append(self._array("piece", [self._piece(h[2]) for h in heads]))
+        done["row"].append(self._array("row", [-1 if h[3] is None else h[3] for h in heads]))
         done["offset"].append(starts[np.asarray(keep, np.int64)])
-        done["source"].append(np.fromiter((source_hash(h[4]) for h in heads), np.uint64, len(heads)))
+        done["source"].append(self._array("source", [source_hash(h[4]) for h in heads]))
         if len(self.summary):
             table = records_table(records, self.summary, ignore_other_keys=True)
             for f in self.summary:

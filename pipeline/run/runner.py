@@ -264,14 +264,16 @@ def run(inputs: list[str], out_dir: str | Store, config: RunConfig, executor=Non
     todo = normalize_todo_rows(norm_stage, table, first[banned[first] < 0], retry_failed,
                                config.normalize.storage_options)
     ran = {"normalize tasks run": len(todo)}
-    near = None
+    near, known_pairs = None, 0
     if config.curation.near_duplicates:  # items: asset ids; ``load``: the normalized mesh's location
         near = NearDuplicateIndex(similarities=read_similarities(norm_stage),
                                   loader=lambda at: fmt.decode_mesh_row(norm_stage.read_piece_row(at)))
+        known_pairs = len(near.known)
     sampled_early: set[str] = set()
+    sample_stage = None
     if config.sample is not None and len(todo):
-        sampled_early = _normalize_then_sample(executor, table, first, banned, todo, norm_stage, out_dir, config,
-                                               retry_failed, progress, near)
+        sample_stage, sampled_early = _normalize_then_sample(executor, table, first, banned, todo, norm_stage,
+                                                             out_dir, config, retry_failed, progress, near)
     elif len(todo):
         run_stage(executor, normalize_task, todo, lambda r: r.work_key, norm_stage,
                   (norm_stage, config.normalize), died_record, "normalize", progress,
@@ -279,15 +281,14 @@ def run(inputs: list[str], out_dir: str | Store, config: RunConfig, executor=Non
     norm_stage.commit()  # on a store: the log's last segment (locally every entry is in the log already)
 
     state = decide_inputs(table, norm_stage, rules, banned, near)
-    if near is not None:
+    if near is not None and len(near.known) > known_pairs:  # pairs are only added
         write_similarities(norm_stage, near)
     ok = state.dec.rows(decide.OK)
     packs = [("meshes", _file_groups(state.sizes(ok, "mesh"), config.shard_bytes, layout.MESH_FILE, ok))]
     norm_stage.entries.drop(*NORM_SUMMARY.names)  # what stays is what assets.parquet and the packed files need
-    sample_stage = None
     if config.sample is not None:
         sample_stage, ran["sample tasks run"] = _run_sample(executor, state, ok, norm_stage, out_dir, config,
-                                                            retry_failed, progress, sampled_early)
+                                                            retry_failed, progress, sampled_early, sample_stage)
         sampled = state.dec.rows(decide.OK)
         packs.append(("shards", _file_groups(state.sizes(sampled, "shard"), config.shard_bytes, layout.SHARD_FILE,
                                              sampled)))
@@ -474,9 +475,7 @@ def read_similarities(norm_stage: StageDir) -> dict:
 
 
 def write_similarities(norm_stage: StageDir, near: NearDuplicateIndex) -> None:
-    """Keep the pairs ``near`` compared (``read_similarities``); nothing when none is new."""
-    if near.known == read_similarities(norm_stage):
-        return
+    """Keep the pairs ``near`` compared, for ``read_similarities``."""
     pairs = sorted([a, b, s] for (a, b), s in near.known.items())
     norm_stage.store.write_bytes(SIMILARITIES_FILE, json.dumps({"tolerance": near.tolerance, "pairs": pairs}) + "\n")
 
@@ -496,22 +495,20 @@ def _extents(values: pa.Array) -> np.ndarray:
 
 def _normalize_then_sample(executor, table: InputTable, first: np.ndarray, banned: np.ndarray, todo: np.ndarray,
                            norm_stage, out_dir, config: RunConfig, retry_failed, progress,
-                           near: NearDuplicateIndex | None = None) -> set[str]:
+                           near: NearDuplicateIndex | None = None) -> tuple[StageDir, set[str]]:
     """Normalize the rows ``todo`` and sample each asset as soon as its status is final, on one task queue.
 
     An asset's duplicate status (exact, and near with ``near``) depends only on the assets before it
     in input order, so once every earlier input is normalized it is known: the asset is queued for
     sampling then, while later assets still normalize (no barrier between the stages, no worker idle
-    at the tail of normalize). Returns the asset ids sampled here; the sample phase does the rest
-    (those whose sampling died in a batch, and with ``--retry-failed`` nothing else).
+    at the tail of normalize). Returns (the sample stage, the asset ids sampled here); the sample
+    phase does the rest (those whose sampling died in a batch, and with ``--retry-failed`` nothing else).
     """
     from collections import deque
 
     from pipeline.geometry.neardup import group_key
 
-    sample_stage = StageDir(out_dir, "sample", config.sample_key(), fmt.SHARD_SCHEMA, upstream=norm_stage,
-                            summary=SAMPLE_SUMMARY)
-    sample_stage.load()
+    sample_stage = _sample_stage(out_dir, config, norm_stage)
     size = batch_size(len(todo), getattr(executor, "n_workers", 1))
     jobs = deque(("normalize", todo[i:i + size]) for i in range(0, len(todo), size))  # rows: refs when submitted
     entries = norm_stage.entries
@@ -558,6 +555,7 @@ def _normalize_then_sample(executor, table: InputTable, first: np.ndarray, banne
     advance()
     norm_args = (norm_stage, config.normalize)
     sample_args = (norm_stage, sample_stage, config.sample, config.normalize)
+
     def next_job():
         if not jobs:
             return None
@@ -592,7 +590,7 @@ def _normalize_then_sample(executor, table: InputTable, first: np.ndarray, banne
                 bar.update(1)
     sample_stage.close()
     release_memory()
-    return sampled
+    return sample_stage, sampled
 
 
 def _needs_run(stage: StageDir, key: str, retry_failed: bool) -> bool:
@@ -773,14 +771,22 @@ def pack_groups(sizes: list[int], target: int) -> list[range]:
     return groups
 
 
-def _run_sample(executor, state: InputState, ok: np.ndarray, norm_stage: StageDir, out_dir, config: RunConfig,
-                retry_failed, progress, sampled_early: set[str] = frozenset()) -> tuple[StageDir, int]:
-    """Sample the ok rows not sampled yet; then fold the sample stage into ``state``: its entry per
-    row, a failed sampling as the row's failure, the fidelity thresholds. Returns (the sample stage,
-    how many assets were sampled in all)."""
+def _sample_stage(out_dir, config: RunConfig, norm_stage: StageDir) -> StageDir:
+    """The sample stage's folder, its log loaded."""
     stage = StageDir(out_dir, "sample", config.sample_key(), fmt.SHARD_SCHEMA, upstream=norm_stage,
                      summary=SAMPLE_SUMMARY)
     stage.load()
+    return stage
+
+
+def _run_sample(executor, state: InputState, ok: np.ndarray, norm_stage: StageDir, out_dir, config: RunConfig,
+                retry_failed, progress, sampled_early: set[str] = frozenset(),
+                stage: StageDir | None = None) -> tuple[StageDir, int]:
+    """Sample the ok rows not sampled yet; then fold the sample stage into ``state``: its entry per
+    row, a failed sampling as the row's failure, the fidelity thresholds. ``stage``: the sample
+    stage as the overlapped phase left it (else it is loaded here). Returns (the sample stage, how
+    many assets were sampled in all)."""
+    stage = _sample_stage(out_dir, config, norm_stage) if stage is None else stage
     ids = state.asset_id.take(pa.array(ok, pa.int64()))
     mesh_at = state.norm_entries[ok]
     norm = state.norm

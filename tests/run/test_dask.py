@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import SAMPLE_CORPUS, SAMPLE_MANIFEST
+from conftest import SAMPLE_CORPUS, SAMPLE_MANIFEST, kill_process_groups
 from pipeline.cli import main
 
 K = "20000"
@@ -120,11 +120,7 @@ def test_real_cluster_survives_a_killed_worker_and_a_hanging_asset(tmp_path):
         assert hung["status"] == "failed" and "timed out after 3 s" in hung["reason"]
         client.close()
     finally:
-        for p in procs[::-1]:
-            try:
-                os.killpg(p.pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
+        kill_process_groups(procs)
 
 
 def test_workers_exit_cleanly(tmp_path):

@@ -20,7 +20,7 @@ from pathlib import Path
 import pyarrow.parquet as pq
 import pytest
 
-from conftest import SAMPLE_CORPUS
+from conftest import SAMPLE_CORPUS, kill_process_groups
 from pipeline.cli import main
 from s3_fixtures import REGION, make_bucket
 
@@ -278,11 +278,7 @@ def test_real_cluster_writing_to_the_store_survives_a_killed_worker(endpoint, lo
         assert main(["verify", out, *_cli_options(endpoint)]) == 0
         client.close()
     finally:
-        for p in procs[::-1]:
-            try:
-                os.killpg(p.pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
+        kill_process_groups(procs)
 
 
 # ------------------------------------------------------------------------------------ the lock
