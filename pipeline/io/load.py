@@ -17,16 +17,18 @@ import os
 import re
 import stat
 import struct
-from dataclasses import dataclass, field
 
 import numpy as np
 
 from pipeline.errors import AssetError
 from pipeline.io import gltf, remote
+from pipeline.io.formats import SCENE_FORMATS, AssetSource, read_scene
+from pipeline.io.raw import RawMesh
 from pipeline.io.readers import binary_ply_has_mixed_polygons, read_binary_ply, read_obj, read_off
 
-SUPPORTED_FORMATS = ("glb", "gltf", "obj", "ply", "stl", "off")
-MESH_EXTENSIONS = tuple("." + f for f in SUPPORTED_FORMATS)
+SUPPORTED_FORMATS = ("glb", "gltf", "obj", "ply", "stl", "off", "fbx", "dae", "usd", "abc", "blend")
+MESH_EXTENSIONS = (".glb", ".gltf", ".obj", ".ply", ".stl", ".off", ".fbx", ".dae", ".usd", ".usda", ".usdc", ".usdz",
+                   ".abc", ".blend")
 
 _TEXT_READERS = {"obj": read_obj, "off": read_off, "ply_binary": read_binary_ply}
 _NOT_MESH_MAGIC = {
@@ -39,26 +41,55 @@ _NOT_MESH_MAGIC = {
 }
 
 
-@dataclass
-class RawMesh:
-    """A flattened triangle soup as loaded, before any cleaning.
+_FBX_BINARY = b"Kaydara FBX Binary"
+_ZSTD = b"\x28\xb5\x2f\xfd"
+_HDF5 = b"\x89HDF\r\n\x1a\n"
 
-    vertices: (N, 3) float64, world space. faces: (M, 3) int64 (may index out of range or hit
-    non-finite vertices; the cleaning stage handles that).
-    """
 
-    vertices: np.ndarray
-    faces: np.ndarray
-    format: str
-    n_geometries: int = 0
-    n_instances: int = 0
-    skipped_primitives: dict = field(default_factory=dict)
+def sniff_scene(head: bytes) -> str | None:
+    """The scene format (FBX, Collada, USD, Alembic, .blend) the first bytes show, or None."""
+    if head.startswith(_FBX_BINARY):
+        return "fbx"
+    if head.startswith((b"PXR-USDC", b"#usda")):
+        return "usd"
+    if head.startswith(b"PK\x03\x04") and _zip_first_name(head).lower().endswith((".usd", ".usda", ".usdc")):
+        return "usd"  # a USDZ package: an uncompressed zip whose first file is the root layer
+    if head.startswith(b"Ogawa"):
+        return "abc"
+    if head.startswith(b"BLENDER") or head.startswith(_ZSTD):
+        return "blend"  # zstd: Blender 3.0+ compressed .blend (no other format read here uses zstd)
+    if head.startswith(b"\x1f\x8b") and _gunzip_head(head).startswith(b"BLENDER"):
+        return "blend"  # Blender 2.8-2.9x compressed .blend
+    text = head.lstrip().removeprefix(b"\xef\xbb\xbf").lstrip()
+    if text.startswith(b";") and b"FBX" in text[:200] or b"FBXHeaderExtension:" in head:
+        return "fbx"  # ASCII FBX: '; FBX 7.4.0 project file' and the header extension block
+    if b"<COLLADA" in head and text.startswith(b"<"):
+        return "dae"
+    return None
+
+
+def _zip_first_name(head: bytes) -> str:
+    if len(head) < 30:
+        return ""
+    n = struct.unpack("<H", head[26:28])[0]
+    return head[30:30 + n].decode("utf-8", errors="replace")
+
+
+def _gunzip_head(head: bytes) -> bytes:
+    import zlib
+
+    try:
+        return zlib.decompressobj(16 + zlib.MAX_WBITS).decompress(head, 16)
+    except zlib.error:
+        return b""
 
 
 def sniff_format(head: bytes, size: int) -> str | None:
     """The mesh format the first bytes of a file show, or None when they show none."""
     if head[:4] == b"glTF":
         return "glb"
+    if scene := sniff_scene(head):
+        return scene
     n_stl = struct.unpack("<I", head[80:84])[0] if len(head) >= 84 else -1
     if size >= 84 and size == 84 + 50 * n_stl:
         return "stl"  # binary STL; checked before 'solid' since CAD exporters write 'solid' headers
@@ -97,6 +128,9 @@ def detect_format(path: str, head: bytes, size: int) -> str:
     found = sniff_format(head, size)
     if found is not None:
         return found
+    if head.startswith(_HDF5):
+        raise AssetError("an HDF5 file: a legacy (HDF5) Alembic archive, which is not read; "
+                         "re-export it as Ogawa Alembic (Alembic 1.5+ writes Ogawa)")
     if ext == "glb":
         raise AssetError(f"bad GLB magic {head[:4]!r} (expected b'glTF'); content looks like {describe_non_mesh(head)}")
     raise AssetError(
@@ -156,6 +190,9 @@ def load_bytes(data: bytes, path: str, *, max_bytes: int, storage_options: dict 
     fmt = detect_format(path, data[:4096], len(data))
     if fmt in _TEXT_READERS:
         return _read_text_mesh(data, fmt)
+    if fmt in SCENE_FORMATS:
+        resolver = gltf.resolver_for(path, max(0, max_bytes - len(data)), storage_options)
+        return read_scene(fmt, AssetSource(path, data, max_bytes, resolver, storage_options))
     if fmt == "stl":
         data = _trim_binary_stl(data)
     if fmt == "ply" and binary_ply_has_mixed_polygons(data):
