@@ -48,4 +48,5 @@ def assert_same_scene(path: str, reference: str = "scene.glb", tol: float = 0.01
     _, got = normalized(path)
     d = chamfer(got, ref)
     assert d < tol, f"{path}: Chamfer distance {d:.4f} to {reference} (limit {tol})"
-    assert len(got.faces) == len(ref.faces), f"{path}: {len(got.faces)} faces after cleaning, {reference} has {len(ref.faces)}"
+    assert len(got.faces) == len(ref.faces), \
+        f"{path}: {len(got.faces)} faces after cleaning, {reference} has {len(ref.faces)}"

@@ -19,8 +19,8 @@ import sys
 
 
 def build_scene():
-    import bpy
-    import bmesh  # noqa: I001 (bmesh is importable only once bpy is)
+    import bpy  # noqa: I001 (bmesh is importable only once bpy is)
+    import bmesh
 
     bpy.ops.wm.read_factory_settings(use_empty=True)
     scene = bpy.context.scene

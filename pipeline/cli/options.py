@@ -199,11 +199,13 @@ def exit_code(n_failed: int, max_failed: int) -> int:
 
 def check_inputs_exist(inputs: list[str]) -> None:
     """Refuse a missing input before a cluster is started for nothing."""
+    from pipeline.io.archive import is_member_path
     from pipeline.io.inputs import InputError
 
-    missing = [i for i in inputs if not os.path.exists(i)]
+    missing = [i for i in inputs if not os.path.exists(i) and not is_member_path(i)]
     if missing:
-        raise InputError(f"input {missing[0]!r} does not exist (expected a mesh file, a folder or a manifest)")
+        raise InputError(f"input {missing[0]!r} does not exist (expected a mesh file, a folder, a manifest "
+                         "or ARCHIVE/member)")
 
 
 def add_normalize_options(p: argparse.ArgumentParser) -> None:

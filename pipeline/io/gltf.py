@@ -17,6 +17,7 @@ import base64
 import binascii
 import json
 import os
+import posixpath
 import re
 import stat
 import struct
@@ -26,7 +27,7 @@ from urllib.parse import unquote
 import numpy as np
 
 from pipeline.errors import AssetError
-from pipeline.io import remote
+from pipeline.io import archive, remote
 
 MAX_NODE_DEPTH = 256
 _GLB_HEADER = struct.Struct("<4sII")
@@ -235,10 +236,49 @@ class UrlResolver(ContainedResolver):
         return UrlResolver(base, storage_options=self.storage_options, _root=self.root, _shared=self._shared)
 
 
+class ArchiveResolver(ContainedResolver):
+    """``ContainedResolver`` for an asset inside an archive (``pipeline.io.archive``): reads only regular
+    members inside the asset member's folder of the same archive, each at most once, within ``budget``;
+    link members are refused."""
+
+    def __init__(self, archive_path: str, folder: str, budget: int | None = None, *, _root: str | None = None,
+                 _shared=None):
+        self.archive_path = archive_path
+        self.base = folder
+        self.root = folder if _root is None else _root
+        self._shared = _shared or _Shared(budget)
+
+    def resolve(self, name, what: str = "referenced file") -> str:
+        rel = _relative_name(name, what)
+        target = posixpath.normpath(posixpath.join(self.base, rel)) if self.base else posixpath.normpath(rel)
+        root = self.root
+        inside = not root or target == root or target.startswith(root + "/")
+        if target == ".." or target.startswith("../") or not inside:
+            raise AssetError(f"{what} URI {name!r} points outside the asset's folder; refused (never read)")
+        return target
+
+    def _read(self, member: str, name: str, what: str) -> bytes:
+        found = archive.open_archive(self.archive_path)
+        entry = found.find(member, f"{what} URI {name!r}: archive member")
+        budget = self._shared.budget
+        if budget is not None and entry.size > budget:
+            raise AssetError(self._too_big(name, what, f"{entry.size} bytes"))
+        data = found.read(entry, budget if budget is not None else 1 << 62, f"{what} URI {name!r}: archive member")
+        if budget is not None:
+            self._shared.budget = budget - len(data)
+        return data
+
+    def _at(self, base: str) -> "ArchiveResolver":
+        return ArchiveResolver(self.archive_path, base, _root=self.root, _shared=self._shared)
+
+
 def resolver_for(path: str, budget: int | None, storage_options: dict | None = None) -> ContainedResolver:
-    """The resolver of the references of the asset at ``path`` (a file name or a URL): confined to its folder."""
+    """The resolver of the references of the asset at ``path`` (a file name, a URL or an archive
+    member): confined to its folder."""
     if remote.is_url(path):
         return UrlResolver(remote.url_folder(path), budget, storage_options)
+    if (member := archive.split_member(path)) is not None:
+        return ArchiveResolver(member.archive, posixpath.dirname(posixpath.normpath(member.member)), budget)
     return ContainedResolver(os.path.dirname(os.path.abspath(path)), budget=budget)
 
 

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from typing import Iterator
 
 from pipeline.format.ids import derive_asset_id
+from pipeline.io.archive import is_member_path
 from pipeline.io.load import MESH_EXTENSIONS
 from pipeline.io.remote import is_url
 
@@ -91,10 +92,11 @@ def iter_inputs(inputs: list[str], input_format: str | None = None) -> Iterator[
             rows = ({"path": p} for p in _walk_meshes(item))
         elif item.lower().endswith(MANIFEST_EXTENSIONS) and os.path.isfile(item):
             rows = iter_manifest(item)
-        elif os.path.exists(item):
+        elif os.path.exists(item) or is_member_path(item):
             rows = [{"path": item}]
         else:
-            raise InputError(f"input {item!r} does not exist (expected a mesh file, a folder or a manifest)")
+            raise InputError(f"input {item!r} does not exist (expected a mesh file, a folder, a manifest "
+                             "or ARCHIVE/member)")
         for row in rows:
             yield _to_ref(index, row)
             index += 1

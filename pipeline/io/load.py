@@ -21,7 +21,7 @@ import struct
 import numpy as np
 
 from pipeline.errors import AssetError
-from pipeline.io import gltf, remote
+from pipeline.io import archive, gltf, remote
 from pipeline.io.formats import SCENE_FORMATS, AssetSource, read_scene
 from pipeline.io.raw import RawMesh
 from pipeline.io.readers import binary_ply_has_mixed_polygons, read_binary_ply, read_obj, read_off
@@ -164,13 +164,16 @@ def load_asset(path: str, *, max_bytes: int, storage_options: dict | None = None
 
 
 def read_asset(path: str, *, max_bytes: int, storage_options: dict | None = None) -> bytes:
-    """The bytes of the asset file at ``path`` (a file name or a URL); AssetError when it cannot be
-    read, is not a regular file, or is over ``max_bytes`` (refused before it is read)."""
+    """The bytes of the asset file at ``path`` (a file name, a URL, or ``ARCHIVE/member``:
+    ``pipeline.io.archive``); AssetError when it cannot be read, is not a regular file, or is over
+    ``max_bytes`` (refused before it is read)."""
     if remote.is_url(path):
         return remote.read_url(path, max_bytes, storage_options)
     try:
         fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
     except OSError as err:
+        if archive.is_member_path(path):
+            return archive.read_member(path, max_bytes)
         raise AssetError(f"cannot read file: {err.strerror or err}") from None
     st = os.fstat(fd)
     if not stat.S_ISREG(st.st_mode) or st.st_size > max_bytes:

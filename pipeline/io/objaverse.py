@@ -29,6 +29,7 @@ import os
 import re
 import zlib
 
+from pipeline.io.archive import split_member
 from pipeline.io.inputs import uid_problem
 
 __all__ = ["INPUT_FORMATS", "MAX_METADATA_BYTES", "ObjaverseError", "detect", "read_objaverse", "read_objaverse_xl",
@@ -146,8 +147,23 @@ def _row(path: str, uid: str, meta: dict, resolve: _Resolver, within: str, what:
     if os.path.commonpath([within, real]) != within:
         row["error"] = f"path outside {what}: {path} (resolves to {real})"
     elif not os.path.isfile(real):
-        row["error"] = f"file not found: {path}"
+        row["error"] = _member_problem(path, within, what)
+        if not row["error"]:
+            del row["error"]
     return row
+
+
+def _member_problem(path: str, within: str, what: str) -> str:
+    """'' when ``path`` names a member of an archive inside ``within`` (the downloader's
+    ``repos/<org>/<repo>.zip/<path in the repo>``; the member itself is looked up by the task that reads
+    it), else why the row's file is unusable."""
+    member = split_member(path)
+    if member is None:
+        return f"file not found: {path}"
+    real = os.path.realpath(member.archive)
+    if os.path.commonpath([within, real]) != within:
+        return f"path outside {what}: {member.archive} (resolves to {real})"
+    return ""
 
 
 def read_objaverse(root: str) -> list[dict]:

@@ -22,6 +22,7 @@ from pipeline.errors import AssetError, AssetStatus
 from pipeline.format.ids import derive_asset_id
 from pipeline.format.layout import file_digest
 from pipeline.geometry.clean import CleanMesh, clean_and_normalize, face_areas, geometry_hash
+from pipeline.io import archive
 from pipeline.io.inputs import AssetRef
 from pipeline.io.load import load_asset, load_bytes
 from pipeline.io.remote import is_url, read_url
@@ -109,10 +110,17 @@ def filter_rule(info: dict, config: NormalizeConfig) -> str:
 
 
 def _read_for_id(ref: AssetRef, config: NormalizeConfig) -> tuple[bytes | None, str, str]:
-    """(the bytes of an asset named by a URL, None for a local file (its child reads it); the sha256
+    """(the bytes of an asset named by a URL or inside an archive, None for a local file (its child
+    reads it); the sha256
     of the asset's bytes, '' when it cannot be hashed; why it cannot be read, '' when it may be)."""
     if ref.error:
         return None, "", ref.error
+    if archive.is_member_path(ref.path):  # read here, where the archive's index is kept for the next member
+        try:
+            data = archive.read_member(ref.path, config.max_bytes)
+        except AssetError as err:
+            return None, "", str(err)
+        return data, hashlib.sha256(data).hexdigest(), ""
     if not is_url(ref.path):
         return None, _digest(ref.path, config.max_bytes), ""
     try:
@@ -154,6 +162,11 @@ def _digest(path: str, max_bytes: int) -> str:
     driver, which calls this for an input whose task died, never reads an asset named by a URL)."""
     if is_url(path):
         return ""
+    if archive.is_member_path(path):
+        try:
+            return archive.member_digest(path, max_bytes)
+        except AssetError:
+            return ""
     try:
         st = os.stat(path)
         if not stat.S_ISREG(st.st_mode) or st.st_size > max_bytes:

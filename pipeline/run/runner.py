@@ -30,7 +30,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 from tqdm import tqdm
 
-from pipeline.errors import AssetStatus, reason_pattern
+from pipeline.errors import AssetError, AssetStatus, reason_pattern
 from pipeline.eval.fidelity import FIDELITY_RULES, FIDELITY_VERSION
 from pipeline.format import layout
 from pipeline.format import schema as fmt
@@ -40,6 +40,7 @@ from pipeline.format.layout import file_digest
 from pipeline.format.manifest import manifest_json, write_manifest
 from pipeline.format.storage import Store, open_output
 from pipeline.geometry.neardup import NearDuplicateIndex, descriptor
+from pipeline.io import archive
 from pipeline.io.inputs import AssetRef
 from pipeline.io.remote import is_url, url_stamp, url_stamps
 from pipeline.run import decide
@@ -655,8 +656,10 @@ def _same_file(stage: StageDir, ref: AssetRef, entry: int, stamp: tuple, refresh
 
 def _digest_or_none(path: str) -> str | None:
     try:
+        if archive.is_member_path(path):
+            return archive.member_digest(path, 1 << 62)
         return file_digest(path)
-    except OSError:
+    except (OSError, AssetError):
         return None
 
 

@@ -51,6 +51,7 @@ from pipeline.format import layout
 from pipeline.format import schema as fmt
 from pipeline.format.ids import name_hash
 from pipeline.format.storage import Store, open_output
+from pipeline.io import archive
 
 LOG_FILE = "log.jsonl"
 LOG_SEGMENTS = "log"  # on a store: LOG_SEGMENTS/<12 digits>.jsonl
@@ -93,12 +94,16 @@ class LogEntry(NamedTuple):
 
 
 def file_stamp(path: str) -> tuple:
-    """(path, size in bytes, modification time in ns) of the file at ``path``; (path,) when it cannot
-    be stat'ed. Equal stamps are taken to mean the same bytes (as ``make`` does)."""
+    """(path, size in bytes, modification time in ns) of the file at ``path`` (of the archive, for
+    ``ARCHIVE/member``); (path,) when it cannot be stat'ed. Equal stamps are taken to mean the same
+    bytes (as ``make`` does)."""
     try:
         st = os.stat(path)
     except (OSError, ValueError):
-        return (path,)
+        try:
+            return archive.member_stamp(path)  # ARCHIVE/member: the archive's size and time
+        except (OSError, ValueError):
+            return (path,)
     return (path, st.st_size, st.st_mtime_ns)
 
 
