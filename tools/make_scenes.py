@@ -1,6 +1,6 @@
 """Author the test scene in every format Blender writes (run with a Python that has ``bpy``).
 
-    BPY_PYTHON tools/make_scenes.py OUT_DIR
+    BPY_PYTHON tools/make_scenes.py OUT_DIR [--faces N]
 
 One scene, the same in every file: a Z-up Blender scene (each file declares or converts its up
 axis as its exporter does) holding nested transforms (a parent with a rotation and a non-unit
@@ -8,7 +8,8 @@ scale, a child rotated again), a mesh used by two objects (an instance), a prism
 concave hexagon (an L shape: a fan from the wrong corner folds it), and a camera and a light that
 every reader must leave out. Written as GLB (the reference), binary FBX 7.4, Collada, USDA, USDC,
 USDZ, Alembic (Ogawa) and .blend (plain and compressed). Only the standard library and ``bpy`` are
-used (``bpy`` pins its own numpy, so this never imports the project).
+used (``bpy`` pins its own numpy, so this never imports the project). ``--faces N`` adds a wavy grid
+of quads so that the scene holds about N triangles (the readers' benchmark, ``bench/bench_formats.py``).
 """
 
 from __future__ import annotations
@@ -16,6 +17,25 @@ from __future__ import annotations
 import math
 import os
 import sys
+
+
+def add_grid(n_faces: int) -> None:
+    """A wavy grid of quads (about ``n_faces`` triangles once split) under the root."""
+    import bpy
+
+    s = max(2, int(round((n_faces / 2) ** 0.5)))
+    verts = [(i / s, j / s, 0.05 * math.sin(7 * i / s) * math.cos(5 * j / s))
+             for j in range(s + 1) for i in range(s + 1)]
+    quads = [[j * (s + 1) + i, j * (s + 1) + i + 1, (j + 1) * (s + 1) + i + 1, (j + 1) * (s + 1) + i]
+             for j in range(s) for i in range(s)]
+    mesh = bpy.data.meshes.new("Grid")
+    mesh.from_pydata(verts, [], quads)
+    mesh.update()
+    grid = bpy.data.objects.new("Grid", mesh)
+    bpy.context.scene.collection.objects.link(grid)
+    grid.parent = bpy.data.objects["Root"]
+    grid.location = (-0.5, -0.5, -0.6)
+    bpy.context.view_layer.update()
 
 
 def build_scene():
@@ -92,10 +112,15 @@ def export_all(out: str) -> None:
 
 
 def main(argv: list[str]) -> int:
+    faces = 0
+    if len(argv) == 3 and argv[1] == "--faces" and argv[2].isdigit():
+        faces, argv = int(argv[2]), argv[:1]
     if len(argv) != 1:
         print(__doc__, file=sys.stderr)
         return 2
     build_scene()
+    if faces:
+        add_grid(faces)
     export_all(argv[0])
     return 0
 

@@ -39,12 +39,14 @@ _ASSET_FIELDS = [
      "asset_id of the first asset with identical id, cleaned geometry or near-identical shape"),
     ("similarity", pa.float64(),
      "duplicates: 1.0 when identical, else the near-duplicate similarity (pipeline.geometry.neardup)"),
-    ("format", pa.string(), "format read from the content (glb, gltf, obj, ply, stl, off)"),
+    ("format", pa.string(), "format read from the content (glb, gltf, obj, ply, stl, off, fbx, dae, usd, abc, "
+                            "blend; a failed asset: what its first bytes show, '' when nothing known)"),
     ("source_bytes", pa.int64(), "file size"),
     ("source_sha256", pa.string(), "sha256 of the file bytes"),
     ("n_geometries", pa.int64(), "distinct triangle geometries in the scene"),
     ("n_instances", pa.int64(), "geometry instances flattened (node instances + GPU instances)"),
-    ("skipped_primitives", pa.string(), "JSON {kind: count} of non-triangle primitives skipped (points, lines)"),
+    ("skipped_primitives", pa.string(), "JSON {kind: count} of what the reader left out (points, lines, cameras, "
+                                        "lights, curves, hidden or guide meshes, bad polygons)"),
     ("raw_vertices", pa.int64(), "vertices after flattening, before cleaning"),
     ("raw_faces", pa.int64(), "triangles after flattening, before cleaning"),
     ("removed_out_of_range_faces", pa.int64(), "faces with an index < 0 or >= raw_vertices"),

@@ -41,6 +41,7 @@ _NOT_MESH_MAGIC = {
 }
 
 
+SNIFF_BYTES = 4096  # the head of a file the format is decided from
 _FBX_BINARY = b"Kaydara FBX Binary"
 _ZSTD = b"\x28\xb5\x2f\xfd"
 _HDF5 = b"\x89HDF\r\n\x1a\n"
@@ -190,7 +191,7 @@ def read_asset(path: str, *, max_bytes: int, storage_options: dict | None = None
 
 def load_bytes(data: bytes, path: str, *, max_bytes: int, storage_options: dict | None = None) -> RawMesh:
     """``load_asset`` of bytes already read from ``path`` (glTF references resolve beside ``path``)."""
-    fmt = detect_format(path, data[:4096], len(data))
+    fmt = detect_format(path, data[:SNIFF_BYTES], len(data))
     if fmt in _TEXT_READERS:
         return _read_text_mesh(data, fmt)
     if fmt in SCENE_FORMATS:

@@ -142,8 +142,19 @@ def _status(assets: data.Assets) -> str:
     dup_note = (f'<p class="note">{dup:,} duplicate(s) of an earlier asset: same id or geometry '
                 "(<code>duplicate_of</code> names it).</p>") if dup else ""
     body = (f'<div class="split"><div>{page.img(figures.status_bars(counts), "assets by status")}</div>'
-            f"<div><h3>Commonest reasons</h3>{table}{dup_note}</div></div>")
+            f"<div><h3>Commonest reasons</h3>{table}{dup_note}</div></div>{_formats(assets)}")
     return page.section("Status and failure reasons", body, "status")
+
+
+def _formats(assets: data.Assets) -> str:
+    rows = [[esc(r.format or "unknown content"), num(sum(r.counts.values())),
+             *(num(r.counts.get(s, 0)) for s in ("ok", "failed", "filtered", "duplicate")),
+             f"<code>{esc(r.top_reason)}</code> ({num(r.top_reason_count)})" if r.top_reason else ""]
+            for r in data.format_rows(assets)]
+    if not rows:
+        return ""
+    return ("<h3>By format</h3>" + page.table(["format", "assets", "ok", "failed", "filtered", "duplicate",
+                                                "commonest failure"], rows, {1, 2, 3, 4, 5}))
 
 
 def _geometry(assets: data.Assets, manifest: dict) -> str:

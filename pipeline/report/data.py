@@ -68,7 +68,7 @@ class Assets:
 USED_COLUMNS = ("asset_id", "input_index", "source", "status", "reason", "duplicate_of", "n_vertices", "n_faces",
                 "boundary_edges", "nonmanifold_edges", "n_components", "is_watertight", "is_two_manifold",
                 "is_manifold", "seconds", "n_active_voxels", "n_vertex_voxels", "n_vertex_collisions", "row_bytes",
-                "shard_file", "sample_seconds")
+                "shard_file", "sample_seconds", "format")
 
 
 def read_asset_columns(out_dir: str | Store) -> Assets:
@@ -138,6 +138,29 @@ def reason_groups(assets: Assets, limit: int = 15) -> tuple[list[ReasonGroup], i
     ranked = sorted(counts.items(), key=lambda kv: (-kv[1], first[kv[0]]))
     groups = [ReasonGroup(s, p, n, reason[first[(s, p)]], first[(s, p)]) for (s, p), n in ranked[:limit]]
     return groups, max(len(ranked) - limit, 0)
+
+
+@dataclass
+class FormatRow:
+    format: str  # '' for assets whose content shows no format we read
+    counts: dict  # status -> assets
+    top_reason: str  # the commonest failure reason pattern ('' when none failed)
+    top_reason_count: int
+
+
+def format_rows(assets: Assets) -> list[FormatRow]:
+    """Assets per format (most first) with their status counts and commonest failure reason."""
+    if not assets.has("format"):
+        return []
+    fmt_col, status, reason = assets.col("format"), assets.col("status"), assets.col("reason")
+    rows = []
+    for name in set(fmt_col.tolist()):
+        sel = fmt_col == name
+        values, counts = np.unique(status[sel], return_counts=True)
+        failed = Counter(reason_pattern(r) for r in reason[sel & (status == AssetStatus.FAILED)])
+        top, n = failed.most_common(1)[0] if failed else ("", 0)
+        rows.append(FormatRow(str(name), {str(v): int(c) for v, c in zip(values, counts)}, top, n))
+    return sorted(rows, key=lambda r: (-sum(r.counts.values()), r.format))
 
 
 # ---------------------------------------------------------------------------------------------

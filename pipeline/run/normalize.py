@@ -24,7 +24,7 @@ from pipeline.format.layout import file_digest
 from pipeline.geometry.clean import CleanMesh, clean_and_normalize, face_areas, geometry_hash
 from pipeline.io import archive
 from pipeline.io.inputs import AssetRef
-from pipeline.io.load import load_asset, load_bytes
+from pipeline.io.load import SNIFF_BYTES, load_asset, load_bytes, sniff_format
 from pipeline.io.remote import is_url, read_url
 from pipeline.run.guard import GuardLimits, run_guarded
 from pipeline.run.topology import topology_stats
@@ -91,6 +91,7 @@ def normalize_asset(ref: AssetRef, config: NormalizeConfig) -> tuple[dict, Clean
             mesh = None
     except AssetError as err:
         record["status"], record["reason"] = AssetStatus.FAILED, str(err)
+        record["format"] = _content_format(ref.path, data)
         mesh = None
     record["seconds"] = round(time.perf_counter() - start, 4)
     return record, mesh
@@ -155,6 +156,20 @@ def _fetch(url: str, config: NormalizeConfig) -> bytes:
     if "error" in box:
         raise box["error"]
     return box["data"]
+
+
+def _content_format(path: str, data: bytes | None) -> str:
+    """The format a failed asset's first bytes show ('' when none or unreadable), so that failures
+    are counted per format (``lato report``)."""
+    if data is not None:
+        return sniff_format(data[:SNIFF_BYTES], len(data)) or ""
+    if is_url(path):
+        return ""
+    try:
+        with open(path, "rb") as fh:
+            return sniff_format(fh.read(SNIFF_BYTES), os.fstat(fh.fileno()).st_size) or ""
+    except (OSError, ValueError):
+        return ""
 
 
 def _digest(path: str, max_bytes: int) -> str:

@@ -9,7 +9,14 @@ import pytest
 from pipeline.errors import reason_pattern
 from pipeline.eval.fidelity import FIDELITY_KEYS
 from pipeline.format import schema as fmt
-from pipeline.report.data import Assets, gallery_picks, read_asset_columns, reason_groups, threshold_effects
+from pipeline.report.data import (
+    Assets,
+    format_rows,
+    gallery_picks,
+    read_asset_columns,
+    reason_groups,
+    threshold_effects,
+)
 
 
 def _table(rows: list[dict], recall=None, precision=None) -> pa.Table:
@@ -49,6 +56,19 @@ def test_reason_groups_count_each_pattern_with_its_first_example():
     assert groups[1].example_index == 4 and "declares 44 bytes" in groups[1].example_reason
     groups, left = reason_groups(Assets(_table(_rows(40)[1:])), limit=1)
     assert (groups[0].status, groups[0].count, left) == ("failed", 5, 1)
+
+
+def test_formats_count_statuses_and_their_commonest_failure():
+    rows = _rows(12)
+    for i, r in enumerate(rows):
+        r["format"] = ["fbx", "glb", "usd"][i % 3]
+    rows[3].update(status="failed", reason="FBX files need the reader 'ufbx', which is not installed")
+    by = {r.format: r for r in format_rows(Assets(_table(rows)))}
+    assert set(by) == {"fbx", "glb", "usd"} and sum(sum(r.counts.values()) for r in by.values()) == 12
+    assert by["fbx"].counts == {"ok": 2, "failed": 1, "filtered": 1} and "need the reader" in by["fbx"].top_reason
+    assert by["glb"].counts == {"ok": 3, "failed": 1} and by["glb"].top_reason_count == 1
+    assert "declares N bytes" in by["glb"].top_reason
+    assert by["usd"].counts == {"ok": 3, "filtered": 1} and by["usd"].top_reason == ""
 
 
 def test_threshold_effects_count_assets_and_faces_removed():

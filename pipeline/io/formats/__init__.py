@@ -30,15 +30,16 @@ class SceneFormat:
     title: str
     module: str
     library: str | None
+    package: str | None  # the library's name on PyPI
     extra: str | None
 
 
 SCENE_FORMATS = {
-    "fbx": SceneFormat("fbx", "FBX", "pipeline.io.formats.fbx", "ufbx", None),
-    "dae": SceneFormat("dae", "Collada", "pipeline.io.formats.collada", "collada", None),
-    "usd": SceneFormat("usd", "USD", "pipeline.io.formats.usd", "pxr", "usd"),
-    "abc": SceneFormat("abc", "Alembic", "pipeline.io.formats.alembic", "alembic", "alembic"),
-    "blend": SceneFormat("blend", ".blend", "pipeline.io.formats.blender", None, None),
+    "fbx": SceneFormat("fbx", "FBX", "pipeline.io.formats.fbx", "ufbx", "ufbx", None),
+    "dae": SceneFormat("dae", "Collada", "pipeline.io.formats.collada", "collada", "pycollada", None),
+    "usd": SceneFormat("usd", "USD", "pipeline.io.formats.usd", "pxr", "usd-core", "usd"),
+    "abc": SceneFormat("abc", "Alembic", "pipeline.io.formats.alembic", "alembic", "alembic3d", "alembic"),
+    "blend": SceneFormat("blend", ".blend", "pipeline.io.formats.blender", None, None, None),
 }
 
 
@@ -112,6 +113,6 @@ def _module(spec: SceneFormat):
         except ImportError:
             how = (f"install the '{spec.extra}' extra (pip install 'lato-data[{spec.extra}]')" if spec.extra
                    else "it is a default dependency: reinstall lato-data")
-            raise AssetError(f"{spec.title} files need the reader '{spec.library}', which is not installed: "
-                             f"{how}") from None
+            raise AssetError(f"{spec.title} files need the reader {spec.package} (import {spec.library}), which "
+                             f"is not installed: {how}") from None
     return importlib.import_module(spec.module)
