@@ -644,8 +644,10 @@ def _same_file(stage: StageDir, ref: AssetRef, entry: int, stamp: tuple, refresh
     ``refreshed``). An entry that records no stamp is decided by the sha256 alone; one without
     either (a file that was never read) is redone."""
     recorded = stage.source_at(entry)
-    if recorded is not None and (len(recorded) != 3 or len(stamp) != 3 or recorded[1] != stamp[1]):
+    if recorded is not None and (len(recorded) != 3 or len(stamp) != 3):
         return False
+    if recorded is not None and recorded[1] != stamp[1] and not archive.is_member_path(ref.path):
+        return False  # another size is another file (but an archive's size says nothing of one member)
     record = stage.record_at(entry)
     sha = record.get("source_sha256")
     if not sha or len(stamp) != 3 or _digest_or_none(ref.path) != sha:

@@ -17,12 +17,13 @@ from pipeline.format import layout
 from pipeline.io import archive
 from pipeline.io.load import load_asset
 
-# a repository of the bundled corpus: a GLB, a glTF with its external buffer, an OBJ, a PLY, an STL,
-# and the test scene as FBX and Collada (companions read from the same archive)
+# a repository of the bundled corpus: a GLB, a glTF with its external buffer (read from the same
+# archive), an OBJ and an STL
+_CHAIR = "gltf/godot_plastic_monobloc_chair/plastic_monobloc_chair_01"
 REPO_FILES = {
     "models/nested.glb": "glb/trimesh_nested.glb",
-    "models/chair/plastic_monobloc_chair_01_1k.gltf": "gltf/godot_plastic_monobloc_chair/plastic_monobloc_chair_01_1k.gltf",
-    "models/chair/plastic_monobloc_chair_01.bin": "gltf/godot_plastic_monobloc_chair/plastic_monobloc_chair_01.bin",
+    "models/chair/plastic_monobloc_chair_01_1k.gltf": f"{_CHAIR}_1k.gltf",
+    "models/chair/plastic_monobloc_chair_01.bin": f"{_CHAIR}.bin",
     "assets/chair.obj": "obj/trimesh_chair_model24765.obj",
     "assets/deep/soup.stl": "stl/trimesh_soup.stl",
 }
@@ -221,3 +222,13 @@ def test_objaverse_xl_archives_give_the_rows_meshes_and_shards_of_the_extracted_
     os.utime(path, ns=(1, 1))
     assert _run(packed, tmp_path / "packed") == 0
     assert _rows(tmp_path / "packed") == packed_rows
+    # a member changed inside a rewritten archive (another size): that object alone is redone
+    repo = make_repo(repos)
+    shutil.copy(SAMPLE_CORPUS / "obj/trimesh_negative_indices.obj", repo / "assets/chair.obj")
+    os.remove(path)
+    archive_repo(repo, fmt)
+    shutil.rmtree(repo)
+    assert _run(packed, tmp_path / "packed") == 0
+    changed = [(a["uid"], a["source_sha256"] != b["source_sha256"])
+               for a, b in zip(packed_rows, _rows(tmp_path / "packed"))]
+    assert [uid.endswith("chair.obj") for uid, _ in changed] == [c for _, c in changed]
