@@ -69,7 +69,7 @@ clean:
 
 ## coverage-guided fuzzing of every reader and the row decoder (atheris; the `fuzz` extra), FUZZ_SECONDS each
 FUZZ_SECONDS ?= 60
-FUZZ_TARGETS ?= glb gltf obj ply stl off row objaverse
+FUZZ_TARGETS ?= glb gltf obj ply stl off row objaverse fbx dae usd abc
 fuzz:
 	@test -x $(BIN)/python || $(MAKE) venv
 	@$(BIN)/python -c "import atheris" 2>/dev/null || $(BIN)/pip install --quiet 'atheris>=2.3'  # the fuzz extra

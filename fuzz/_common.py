@@ -67,12 +67,15 @@ def builtin_seeds(ext: str) -> list[bytes]:
 
 
 def seeds(*globs: str) -> list[bytes]:
-    """Seed inputs from the bundled corpus (written to the corpus folder on the first run)."""
+    """Seed inputs from the bundled corpus, and for the scene formats the test scene
+    (``tests/data/scenes``), written to the corpus folder on the first run."""
     import glob
 
     out = []
     for g in globs:
-        for p in sorted(glob.glob(os.path.join(REPO, "manifests", "sample_corpus", g))):
+        found = glob.glob(os.path.join(REPO, "manifests", "sample_corpus", g))
+        found += glob.glob(os.path.join(REPO, "tests", "data", "scenes", g))
+        for p in sorted(found):
             if os.path.getsize(p) <= 256 << 10:
                 out.append(open(p, "rb").read())
     return out

@@ -38,7 +38,7 @@ SCENE_FORMATS = {
     "fbx": SceneFormat("fbx", "FBX", "pipeline.io.formats.fbx", "ufbx", "ufbx", None),
     "dae": SceneFormat("dae", "Collada", "pipeline.io.formats.collada", "collada", "pycollada", None),
     "usd": SceneFormat("usd", "USD", "pipeline.io.formats.usd", "pxr", "usd-core", "usd"),
-    "abc": SceneFormat("abc", "Alembic", "pipeline.io.formats.alembic", "alembic", "alembic3d", "alembic"),
+    "abc": SceneFormat("abc", "Alembic", "pipeline.io.formats.alembic", "alembic3d", "alembic3d", "alembic"),
     "blend": SceneFormat("blend", ".blend", "pipeline.io.formats.blender", None, None, None),
 }
 
