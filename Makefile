@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 OUT    ?= out/sample
 STAMP  := $(VENV)/.installed
 
-.PHONY: shards test test-slow test-all bench clean venv fuzz browser report lint docs docs-gen docs-serve
+.PHONY: shards test test-slow test-all bench clean venv fuzz browser report lint docs docs-gen docs-serve blender
 
 venv: $(STAMP)
 
@@ -63,6 +63,22 @@ browser:
 		SUDO=$$([ "$$(id -u)" = 0 ] || echo sudo); \
 		$$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq --no-install-recommends \
 			chromium chromium-driver; fi
+
+## Blender as a Python module (bpy 4.5 LTS: GPL, about 800 MB, needs Python 3.11 and its own numpy<2) in its
+## own venv, never the project's: .blend files and the Blender fallback use it through LATO_BLENDER
+BLENDER_PYTHON ?= $(PYTHON)
+BLENDER_VENV   ?= .venv-blender
+BLENDER_STAMP  := $(BLENDER_VENV)/.installed
+blender: $(BLENDER_STAMP)
+	@echo "Blender is ready; point the pipeline to it with:"
+	@echo "  export LATO_BLENDER=$(abspath $(BLENDER_VENV))/bin/python"
+
+$(BLENDER_STAMP):
+	$(BLENDER_PYTHON) -m venv $(BLENDER_VENV)
+	$(BLENDER_VENV)/bin/pip install --quiet --upgrade pip
+	$(BLENDER_VENV)/bin/pip install --quiet 'bpy==4.5.*'
+	$(BLENDER_VENV)/bin/python -c "import bpy; print('bpy', bpy.app.version_string)"
+	touch $(BLENDER_STAMP)
 
 clean:
 	rm -rf out .pytest_cache
