@@ -232,3 +232,45 @@ def test_objaverse_xl_archives_give_the_rows_meshes_and_shards_of_the_extracted_
     changed = [(a["uid"], a["source_sha256"] != b["source_sha256"])
                for a, b in zip(packed_rows, _rows(tmp_path / "packed"))]
     assert [uid.endswith("chair.obj") for uid, _ in changed] == [c for _, c in changed]
+
+
+SCENE_FILES = ["scene.fbx", "scene.dae", "scene.usda", "scene.usdc", "scene.usdz", "scene.abc"]
+ROOT_USDA = """#usda 1.0
+(
+    upAxis = "Y"
+    metersPerUnit = 1
+)
+def "A" (
+    prepend references = @./parts/tri.usda@</Tri>
+)
+{
+}
+"""
+PART_USDA = """#usda 1.0
+def Mesh "Tri"
+{
+    int[] faceVertexCounts = [3]
+    int[] faceVertexIndices = [0, 1, 2]
+    point3f[] points = [(0, 0, 0), (1, 0, 0), (0, 1, 0)]
+}
+"""
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_scene_formats_and_their_companion_layers_read_from_archives(tmp_path, monkeypatch, fmt):
+    from scenes import scene_path
+
+    monkeypatch.delenv("LATO_BLENDER", raising=False)
+    repo = tmp_path / "scenes"
+    (repo / "usd" / "parts").mkdir(parents=True)
+    for name in SCENE_FILES:
+        shutil.copy(scene_path(name), repo / name)
+    (repo / "usd" / "root.usda").write_text(ROOT_USDA)
+    (repo / "usd" / "parts" / "tri.usda").write_text(PART_USDA)
+    path = archive_repo(repo, fmt)
+    for name in SCENE_FILES + ["usd/root.usda"]:
+        a = load_asset(f"{path}/{name}", max_bytes=1 << 30)
+        b = load_asset(str(repo / name), max_bytes=1 << 30)
+        assert (a.vertices == b.vertices).all() and (a.faces == b.faces).all(), name
+        assert a.skipped_primitives == b.skipped_primitives, name
+    assert len(load_asset(f"{path}/usd/root.usda", max_bytes=1 << 30).faces) == 1  # the reference was read
