@@ -34,7 +34,7 @@ _TEXT_READERS = {"obj": read_obj, "off": read_off, "ply_binary": read_binary_ply
 _NOT_MESH_MAGIC = {
     b"\x89PNG": "a PNG image",
     b"\xff\xd8\xff": "a JPEG image",
-    b"PK\x03\x04": "a ZIP archive",
+    b"PK\x03\x04": "a ZIP archive (name a file inside it as ARCHIVE/member)",
     b"%PDF": "a PDF document",
     b"\x1f\x8b": "a gzip archive",
     b"RIFF": "a RIFF (WebP/WAV) file",
