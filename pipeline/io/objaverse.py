@@ -8,7 +8,9 @@
   ``glbs/`` are listed and their uid is the file stem.
 * **Objaverse-XL**: the metadata Parquet (``fileIdentifier``, ``source``, ``license``, ``sha256``)
   with the local file of each row in a ``local_path`` / ``path`` column (relative to the Parquet's
-  folder), as ``objaverse.xl.download_objects`` reports it.
+  folder), as ``objaverse.xl.download_objects`` reports it: for GitHub objects saved as repository
+  archives (``save_repo_format`` zip, tar or tar.gz) a path inside the archive,
+  ``repos/<org>/<repo>.zip/<path in the repo>``, read in place (``pipeline.io.archive``).
 
 Each asset becomes a row for ``pipeline.io.inputs``: ``uid`` (Objaverse uid, or the XL
 ``fileIdentifier``), ``license``, ``name``, ``source`` (annotation ``uri`` or ``objaverse:<uid>``;
