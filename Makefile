@@ -68,7 +68,7 @@ browser:
 ## own venv, never the project's: .blend files and the Blender fallback use it through LATO_BLENDER
 BLENDER_PYTHON ?= $(PYTHON)
 BLENDER_VENV   ?= .venv-blender
-BLENDER_STAMP  := $(BLENDER_VENV)/.installed
+BLENDER_STAMP  := $(BLENDER_VENV)/.installed-bat-1.23
 blender: $(BLENDER_STAMP)
 	@echo "Blender is ready; point the pipeline to it with:"
 	@echo "  export LATO_BLENDER=$(abspath $(BLENDER_VENV))/bin/python"
@@ -77,7 +77,9 @@ $(BLENDER_STAMP):
 	$(BLENDER_PYTHON) -m venv $(BLENDER_VENV)
 	$(BLENDER_VENV)/bin/pip install --quiet --upgrade pip
 	$(BLENDER_VENV)/bin/pip install --quiet 'bpy==4.5.*'
-	$(BLENDER_VENV)/bin/python -c "import bpy; print('bpy', bpy.app.version_string)"
+	$(BLENDER_VENV)/bin/pip install --quiet --no-deps 'blender-asset-tracer==1.23'
+	$(BLENDER_VENV)/bin/python -c "import bpy, blender_asset_tracer as bat; \
+		print('bpy', bpy.app.version_string, '+ blender-asset-tracer', bat.__version__)"
 	touch $(BLENDER_STAMP)
 
 clean:

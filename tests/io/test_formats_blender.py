@@ -1,11 +1,14 @@
 """.blend files and the Blender fallback (``pipeline.io.formats.blender``), read by the Blender that
 ``LATO_BLENDER`` names (``make blender``). Without it the tests that need Blender skip with the reason;
 under ``LATO_REQUIRE_BLENDER=1`` (CI) they fail instead. The checks of the configure-me reason and of
-the .blend block reader need no Blender."""
+the confinement of relative paths need no Blender; a .blend's references are traced by
+blender-asset-tracer inside that Blender, and checked here end to end (with Landlock and without)."""
 
 import dataclasses
 import gzip
 import os
+import shlex
+import shutil
 import subprocess
 import sys
 import time
@@ -16,7 +19,6 @@ import pytest
 from pipeline.errors import AssetError
 from pipeline.io import formats
 from pipeline.io.formats import AssetSource, blender
-from pipeline.io.gltf import resolver_for
 from pipeline.io.load import load_asset
 from pipeline.run.guard import GuardLimits, run_guarded
 from scenes import assert_same_scene, scene_path
@@ -90,40 +92,6 @@ def test_relative_references_stay_inside_the_asset(value, base, expected):
     assert blender._inside(value, base) == expected
 
 
-@pytest.mark.parametrize("name", ["scene.blend", "scene_compressed.blend"])
-def test_the_block_reader_reads_the_committed_files(name):
-    with open(scene_path(name), "rb") as fh:
-        data = blender._inflate(fh.read(), [BIG])
-    blend = blender.BlendFile(data)
-    assert blend.ptr == 8 and blend.end == "<"
-    assert {"Object", "Mesh", "Library", "Image"} <= set(blend.struct_index)
-    assert sum(code == b"OB\0\0" for code, *_ in blend.blocks) == 7  # 2 empties, 3 meshes, camera, light
-    assert blend.references() == []  # the test scene names no other file
-
-
-def test_block_reader_refuses_what_is_not_a_blend():
-    with open(scene_path("scene.blend"), "rb") as fh:
-        data = fh.read()
-    with pytest.raises(AssetError, match="without its SDNA block"):
-        blender.BlendFile(bytearray(data[:4000]))  # truncated before the SDNA
-    with pytest.raises(AssetError, match="no 'BLENDER' header"):
-        blender.BlendFile(bytearray(b"BLENDIR-v405" + data[12:]))
-    with pytest.raises(AssetError, match="file format 07 is not known"):
-        blender.BlendFile(bytearray(b"BLENDER17-07v0500" + data[12:]))
-    dna = data.index(b"SDNANAME")
-    with pytest.raises(AssetError, match="SDNA block does not parse"):
-        blender.BlendFile(bytearray(data[:dna + 8] + b"\xff" * 64 + data[dna + 72:]))
-
-
-def test_uncompressed_size_is_guarded():
-    with open(scene_path("scene_compressed.blend"), "rb") as fh:
-        data = fh.read()
-    with pytest.raises(AssetError, match="over what is left of the size guard"):
-        blender._inflate(data, [len(data) * 2])  # the file inflates to about 4.6 times its size
-    budget = [BIG]
-    assert len(blender._inflate(data, budget)) == BIG - budget[0] == os.path.getsize(scene_path("scene.blend"))
-
-
 # ---------------------------------------------------------------------------------------------
 # with Blender: the committed scene and the fallback
 
@@ -142,6 +110,51 @@ def test_gzip_blend_of_blender_2x(needs_blender, tmp_path):
     with open(scene_path("scene.blend"), "rb") as fh:
         path.write_bytes(gzip.compress(fh.read()))  # how Blender 2.8-2.9x compressed a .blend
     assert_same_scene(str(path))
+
+
+def _source(name: str, data: bytes, max_bytes: int = BIG) -> AssetSource:
+    return AssetSource(name, data, max_bytes, None)
+
+
+def test_what_is_not_a_blend_is_refused(needs_blender):
+    with open(scene_path("scene.blend"), "rb") as fh:
+        data = fh.read()
+    for bad in (data[:4000], b"BLENDIR-v405" + data[12:], b"BLENDER17-07v0500" + data[17:]):
+        with pytest.raises(AssetError, match="not a .blend that blender-asset-tracer reads"):
+            blender.read(_source("bad.blend", bad))  # truncated before its SDNA; a header not known
+    assert len(blender.read(_source("good.blend", data)).faces) == 44
+
+
+def test_uncompressed_size_is_guarded(needs_blender):
+    with open(scene_path("scene_compressed.blend"), "rb") as fh:
+        data = fh.read()
+    with pytest.raises(AssetError, match=r"uncompressed is over the size guard \(\d+ bytes, --max-bytes\)"):
+        blender.read(_source("scene.blend", data, max_bytes=len(data) * 2))  # it inflates to 4.6 times its size
+    assert len(blender.read(_source("scene.blend", data, max_bytes=len(data) * 5)).faces) == 44
+
+
+def _python_running(tmp_path, exe: str, name: str, prelude: str) -> str:
+    """A ``LATO_BLENDER`` (named ``python-...``) that runs ``exe``, a Python with bpy, with ``prelude``
+    before the worker."""
+    if blender._is_blender_executable(exe):
+        pytest.skip(f"{blender.ENV} is a blender executable: this check needs a Python with bpy")
+    code = f"{prelude}; import runpy, sys; sys.argv = sys.argv[1:]; runpy.run_path(sys.argv[0], run_name='__main__')"
+    wrapper = tmp_path / name
+    wrapper.write_text(f"#!/bin/sh\nshift 2  # -E -P\nexec {shlex.quote(exe)} -E -P -c {shlex.quote(code)} \"$@\"\n")
+    wrapper.chmod(0o755)
+    return str(wrapper)
+
+
+def test_blend_without_asset_tracer_says_how_to_install_it(needs_blender, monkeypatch, tmp_path):
+    python = _python_running(tmp_path, needs_blender, "python-without-bat",
+                             "import sys; sys.modules['blender_asset_tracer'] = None")
+    monkeypatch.setenv(blender.ENV, python)
+    with pytest.raises(AssetError, match=r"need blender-asset-tracer .* run `\S+ -m pip install --no-deps "
+                                         r"'blender-asset-tracer==1\.23'`") as err:
+        load_asset(scene_path("scene.blend"), max_bytes=BIG)
+    assert f"`{needs_blender} -m pip" in str(err.value)  # the interpreter Blender runs in, not the wrapper
+    _without_light_reader(monkeypatch, "abc")  # the fallback formats do not need it
+    assert load_asset(scene_path("scene.abc"), max_bytes=BIG).skipped_primitives["read_by_blender_fallback"] == 1
 
 
 @pytest.mark.parametrize("name, fmt", [("scene.fbx", "fbx"), ("scene.dae", "dae"), ("scene.usda", "usd"),
@@ -231,10 +244,10 @@ def test_guarded_asset_gets_its_own_blender_which_dies_with_it(needs_blender, mo
 # with Blender: a scene authored here, with everything a reader must keep, leave out or refuse
 
 AUTHOR = r'''
-import os, sys
+import os, shutil, sys
 import bpy
 
-root = sys.argv[sys.argv.index("--") + 1]
+root, abc = sys.argv[sys.argv.index("--") + 1:][:2]
 asset, outside = os.path.join(root, "asset"), os.path.join(root, "outside")
 os.makedirs(os.path.join(asset, "libs"))
 os.makedirs(outside)
@@ -273,6 +286,18 @@ for path, relative in ((os.path.join(asset, "libs", "lib.blend"), True),
         dst.objects = src.objects
     for obj in dst.objects:
         scene.collection.objects.link(obj)
+os.makedirs(os.path.join(asset, "caches"))
+shutil.copy(abc, os.path.join(asset, "caches", "scene.abc"))
+shutil.copy(abc, os.path.join(outside, "secret.abc"))
+for name, y, path in (("CacheIn", 40, "//caches/scene.abc"), ("CacheOut", -40, os.path.join(outside, "secret.abc"))):
+    objects, caches = set(bpy.data.objects), set(bpy.data.cache_files)
+    bpy.ops.wm.alembic_import(filepath=os.path.join(asset, "caches", "scene.abc"), as_background_job=False)
+    for obj in set(bpy.data.objects) - objects:
+        bpy.data.objects.remove(obj)
+    (cache,) = set(bpy.data.cache_files) - caches
+    cache.filepath = path
+    mod = cube(name, (0, y, 0)).modifiers.new("cache", "MESH_SEQUENCE_CACHE")
+    mod.cache_file, mod.object_path = cache, "/Root/Plate/LPrism"  # the L prism when read, else the cube
 sub = cube("Sub", (0, 0, 0))
 mod = sub.modifiers.new("subsurf", "SUBSURF")
 mod.levels, mod.render_levels = 0, 1
@@ -350,8 +375,9 @@ bpy.ops.wm.save_as_mainfile(filepath=os.path.join(root, "heavy.blend"))
 @pytest.fixture(scope="session")
 def authored(needs_blender, tmp_path_factory):
     """The authored scene (``asset/scene.blend``, zstd; ``asset/large.blend``, the same with Blender
-    4.5's large block headers), its library ``asset/libs/lib.blend`` and, outside the asset's folder,
-    ``outside/secret.blend``, ``secret.obj`` and ``tex.png`` that it names by absolute paths; and
+    4.5's large block headers), its library ``asset/libs/lib.blend`` (zstd) and Alembic cache
+    ``asset/caches/scene.abc`` and, outside the asset's folder, ``outside/secret.blend``,
+    ``secret.abc``, ``secret.obj`` and ``tex.png`` that it names by absolute paths; and
     ``heavy.blend``, a cube whose render-level subdivision needs gigabytes."""
     root = tmp_path_factory.mktemp("blender_scene")
     script = root / "author.py"
@@ -359,7 +385,8 @@ def authored(needs_blender, tmp_path_factory):
     exe = needs_blender
     cmd = ([exe, "--background", "--factory-startup", "--python-exit-code", "1", "--python", str(script)]
            if blender._is_blender_executable(exe) else [exe, str(script)])
-    done = subprocess.run([*cmd, "--", str(root)], capture_output=True, text=True, timeout=300)
+    done = subprocess.run([*cmd, "--", str(root), scene_path("scene.abc")], capture_output=True, text=True,
+                          timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
     return root
 
@@ -371,45 +398,57 @@ def _near(vertices, blender_xyz, tol=0.6):
     return vertices[(np.abs(vertices - target) <= tol * 0.5).all(axis=1)]
 
 
-@pytest.mark.parametrize("name", ["scene.blend", "large.blend"])
-def test_authored_scene_as_a_render_sees_it(needs_blender, authored, name):
-    raw = load_asset(str(authored / "asset" / name), max_bytes=BIG)
+def _check_authored(raw) -> None:
     v = raw.vertices
     # LibBox 12 + Sub at render level 1 48 + ProtoCube twice 24 + Anim 12 + Skinned 12 + Displaced 2 + Importer 12
-    assert len(raw.faces) == 122
-    assert (raw.n_geometries, raw.n_instances) == (7, 8)
+    # + CacheIn 20 (the L prism) + CacheOut 12
+    assert len(raw.faces) == 154
+    assert (raw.n_geometries, raw.n_instances) == (9, 10)
     s = raw.skipped_primitives
     assert (s["hidden"], s["text"], s["curves"], s["armature"]) == (2, 1, 1, 1)  # HiddenRender, ProtoCube
-    assert (s["external_libraries"], s["external_files"], s["import_nodes"]) == (1, 2, 1)
+    assert (s["external_libraries"], s["external_files"], s["import_nodes"]) == (1, 2, 1)  # tex.png, secret.abc
     assert "camera" not in s  # the worker's own camera is not the scene's
     assert len(_near(v, (10, 0, 0))) == 8  # the library inside the asset's folder is read
     assert len(_near(v, (100, 0, 0), tol=5)) == 0 and len(_near(v, (200, 0, 30), tol=5)) == 0  # never what is outside
+    assert len(_near(v, (0, 40, 0), tol=5)) == 12  # the cache inside the asset's folder is read: the L prism
+    assert len(_near(v, (0, -40, 0), tol=5)) == 8  # the cache outside is not: the cube stays
     assert len(_near(v, (30, 0, 0))) == 8 and len(_near(v, (60, 0, 0))) == 0  # at frame_start, not the saved frame
     assert len(_near(v, (-20, 0, 5))) == 8  # deformed by the armature at that frame
-    plane = v[v[:, 1] < -25 * 0.5] / 0.5  # Displaced, in Blender's frame: z is -y
+    plane = v[(v[:, 1] < -25 * 0.5) & (np.abs(v[:, 2]) < 5)] / 0.5  # Displaced, in Blender's frame: z is -y
     assert len(plane) == 4 and np.allclose(plane[:, 1], -30.5)  # displaced without its image (with it: -29.5)
     assert len(_near(v, (0, 10, 0))) == 8 and len(_near(v, (0, -10, 0))) == 8  # the collection instances
     assert len(_near(v, (0, 5, 0))) == 0  # hide_render
 
 
-def test_staged_copy_names_nothing_outside(needs_blender, authored):
-    path = str(authored / "asset" / "scene.blend")
-    with open(path, "rb") as fh:
-        data = fh.read()
-    source = AssetSource(path, data, BIG, resolver_for(path, BIG))
-    folder = authored / "staged"
-    skipped = {}
-    root = blender._stage_blend(source, str(folder), skipped)
-    assert sorted(p.relative_to(folder).as_posix() for p in folder.rglob("*.blend")) == ["libs/lib.blend",
-                                                                                          "scene.blend"]
-    staged = open(root, "rb").read()
-    assert staged.startswith(b"BLENDER") and str(authored / "outside").encode() not in staged
-    assert b"//libs/lib.blend" in staged and b"GeometryNodeImportOBJ" not in staged
-    original = blender.BlendFile(blender._inflate(data, [BIG]))
-    assert {r.value for r in original.references() if not r.node} == {
-        "//libs/lib.blend", str(authored / "outside" / "secret.blend"), str(authored / "outside" / "tex.png"),
-        str(authored / "outside" / "secret.obj")}
-    assert {r.value for r in blender.BlendFile(bytearray(staged)).references()} == {"//libs/lib.blend"}
+# a machine whose Landlock system calls the worker does not know: it runs unconfined
+UNCONFINED = "import platform; platform.machine = lambda: 'unconfined'"
+
+
+@pytest.mark.parametrize("name, landlock", [("scene.blend", True), ("large.blend", True), ("scene.blend", False)])
+def test_authored_scene_as_a_render_sees_it(needs_blender, authored, monkeypatch, tmp_path, name, landlock):
+    """Compressed (zstd) and with Blender 4.5's large block headers; without Landlock, the references
+    cleared before Blender opens the file alone keep every file outside the asset's folder unread."""
+    if not landlock:
+        monkeypatch.setenv(blender.ENV, _python_running(tmp_path, needs_blender, "python-unconfined", UNCONFINED))
+    _check_authored(load_asset(str(authored / "asset" / name), max_bytes=BIG))
+    if not landlock:
+        assert blender._POOL._idle[-1].ready["landlock"] == 0
+
+
+def test_authored_scene_in_an_archive(needs_blender, authored, monkeypatch, tmp_path):
+    """The library and the cache are fetched through the asset's resolver: here from inside a zip."""
+    monkeypatch.setenv(blender.ENV, _python_running(tmp_path, needs_blender, "python-unconfined", UNCONFINED))
+    archive = shutil.make_archive(str(tmp_path / "asset"), "zip", authored / "asset")
+    _check_authored(load_asset(f"{archive}/scene.blend", max_bytes=BIG))
+
+
+def test_library_that_does_not_trace_is_left_out(needs_blender, authored, monkeypatch, tmp_path):
+    monkeypatch.setenv(blender.ENV, _python_running(tmp_path, needs_blender, "python-unconfined", UNCONFINED))
+    asset = shutil.copytree(authored / "asset", tmp_path / "asset")
+    (asset / "libs" / "lib.blend").write_bytes(b"BLENDER-v405" + bytes(64))  # no blocks, no SDNA
+    raw = load_asset(str(asset / "scene.blend"), max_bytes=BIG)
+    assert raw.skipped_primitives["external_libraries"] == 2 and len(raw.faces) == 154 - 12
+    assert len(_near(raw.vertices, (10, 0, 0))) == 0
 
 
 def test_guarded_asset_memory_limit_holds_for_blender(needs_blender, authored):

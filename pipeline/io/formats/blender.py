@@ -4,6 +4,10 @@ Blender (GPL, about 800 MB, its own Python and a numpy<2 pin) is never imported 
 user names it with ``LATO_BLENDER``, either a Python interpreter that can ``import bpy`` (``make
 blender`` makes one: ``.venv-blender``) or a ``blender`` executable, and the script
 ``blender_worker.py`` runs inside it. Without it a .blend fails with the reason saying how to set it.
+A .blend also needs blender-asset-tracer (BAT, Blender Studio's reader of the .blend block
+structure; GPL, so it too runs only inside Blender's interpreter, never in the project's): without
+it a .blend fails with the reason naming the ``pip install`` to run in that Blender's Python (the
+fallback formats do not need it).
 
 What is read (by the worker, see its docstring): the scene at its ``frame_start``, evaluated as a
 render would (render visibility, modifiers with their render settings applied, subdivision at its
@@ -19,18 +23,24 @@ meshes without faces (``meshes_without_faces``), and objects of the scene a rend
 the fallback formats Blender's importer builds the scene (FBX, Collada, USD, Alembic; textures never
 loaded) and the same evaluation follows.
 
-A file never makes Blender open another file by a path it names: before Blender sees a .blend, its
-block structure (SDNA) is read here and every external path is cleared in a private copy
-(``external_files``), except linked libraries and caches given relative to the asset (``//...``)
-inside its own folder, which are fetched through ``source.resolver`` into the copy's folder (their
-own references likewise; the others counted as ``external_libraries``); geometry-nodes import nodes
-are disabled (``import_nodes``). Where the kernel has Landlock the worker is also confined to its
-private folder (and only then reads Collada and USD, whose importers open the files they name).
+A file never makes Blender open another file by a path it names. The asset's bytes are staged in
+the worker's private folder and the worker lists the file's references with BAT (``trace``);
+linked libraries and caches named relative to the asset (``//...``) inside its own folder are
+fetched through ``source.resolver`` into the private folder beside it (a library traced the same
+way, at most ``_MAX_LINKED`` files); every reference that is absolute or leaves the asset's folder,
+and every library not fetched, is made empty in the private copies before Blender opens them.
+Counted: ``external_libraries`` (libraries not read) and ``external_files`` (the other files a
+.blend names, not read: images, fonts, sounds, caches, ...). Geometry-nodes import nodes are removed
+once the file is read, before Blender evaluates it (``import_nodes``). Where the kernel has Landlock
+the worker is also confined to its private folder (and only then reads Collada and USD, whose
+importers open the files they name); the paths BAT does not trace (the file paths of a multi-view
+image's views, Alembic cache layers, OSL scripts and IES files in shading nodes, which this
+evaluation never loads) are covered by that confinement alone.
 
 Processes: a worker starts lazily, reads one file at a time (JSON requests on its stdin, replies on
 its stdout, arrays as .npy files in its private folder) and is reused for the next asset of the same
-process; one that crashes, or does not answer within ``LATO_BLENDER_TIMEOUT_S`` (300 s), is killed
-and the next asset starts a new one. A worker dies with the process that started it
+process; one that crashes, or does not finish an asset within ``LATO_BLENDER_TIMEOUT_S`` (300 s), is
+killed and the next asset starts a new one. A worker dies with the process that started it
 (``PR_SET_PDEATHSIG``) and may add no more address space than the process that started it has left
 under its RLIMIT_AS. So under the per-asset guard (a forked child per asset, killed at the time
 limit, its memory limited, ``pipeline.run.guard``) each asset gets its own Blender (about 1 s of
@@ -49,13 +59,11 @@ import re
 import select
 import shutil
 import signal
-import struct
 import subprocess
 import tempfile
 import threading
 import time
-import zlib
-from dataclasses import dataclass, field
+from urllib.parse import quote
 
 import numpy as np
 
@@ -69,8 +77,9 @@ FAULT_ENV = "LATO_BLENDER_FAULT"  # tests only: 'abort' or 'hang' makes the work
 DEFAULT_TIMEOUT_S = 300.0
 WORKER = os.path.join(os.path.dirname(os.path.abspath(__file__)), "blender_worker.py")
 FORMATS = ("blend", "fbx", "dae", "usd", "abc")
+BAT = "blender-asset-tracer==1.23"  # what `make blender` installs beside bpy
 _MAX_IDLE = 4  # idle workers kept per process (about 250 MB each)
-_MAX_SERVED = 200  # requests before a worker is replaced (Blender's memory is not all handed back)
+_MAX_SERVED = 200  # assets before a worker is replaced (Blender's memory is not all handed back)
 
 
 def configured() -> bool:
@@ -88,23 +97,22 @@ def read(source, fmt: str = "blend") -> RawMesh:
         raise AssetError(_not_configured())
     worker = _POOL.acquire()
     try:
+        worker.begin_asset(_timeout_s())
         folder = worker.new_request_dir()
-        skipped: dict[str, int] = {}
-        inputs = os.path.join(folder, "in")
-        path = _stage_blend(source, inputs, skipped) if fmt == "blend" else _stage_file(source, fmt, inputs)
-        out = os.path.join(folder, "out")
+        inputs, out = os.path.join(folder, "in"), os.path.join(folder, "out")
+        os.mkdir(inputs)
         os.mkdir(out)
-        request = {"path": path, "format": fmt, "out": out}
+        skipped: dict[str, int] = {}
+        if fmt == "blend":
+            path, clear = _Staging(worker, source, inputs, skipped).stage()
+        else:
+            path, clear = _stage_file(source, fmt, inputs), []
+        request = {"op": "read", "path": path, "format": fmt, "out": out, "clear": clear}
         if os.environ.get(FAULT_ENV):
             request["fault"] = os.environ[FAULT_ENV]
-        try:
-            reply = worker.ask(request, _timeout_s())
-        except BaseException:  # a crash, a time-out, or an interrupt mid-request: never reused
-            worker.stop()
-            raise
+        reply = worker.ask(request)
         if not reply.get("ok"):
-            reason = str(reply.get("reason", "no reason given")).replace(inputs + os.sep, "")
-            raise AssetError(f"Blender could not read the file: {reason}")
+            raise AssetError(f"Blender could not read the file: {_reason(reply, inputs)}")
         return _build(reply, out, fmt, skipped)
     finally:
         worker.end_request()
@@ -119,12 +127,23 @@ def _not_configured() -> str:
             f"(a Python where `import bpy` works; `make blender` makes .venv-blender) or {ENV}=/path/to/blender")
 
 
+def _no_bat(python: str) -> str:
+    return (f".blend files need blender-asset-tracer in the Blender that {ENV} names (it lists the files a .blend "
+            f"names before Blender opens it), which is not installed there: run `{python} -m pip install --no-deps "
+            f"'{BAT}'` (a Blender download's own Python may need `{python} -m ensurepip` first; `make blender` "
+            "installs it)")
+
+
 def _timeout_s() -> float:
     try:
         value = float(os.environ.get(TIMEOUT_ENV, DEFAULT_TIMEOUT_S))
     except ValueError:
         value = DEFAULT_TIMEOUT_S
     return value if math.isfinite(value) and value > 0 else DEFAULT_TIMEOUT_S
+
+
+def _reason(reply: dict, inputs: str) -> str:
+    return str(reply.get("reason", "no reason given")).replace(inputs + os.sep, "")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -170,7 +189,6 @@ _SUFFIX = {"fbx": ".fbx", "dae": ".dae", "abc": ".abc"}
 
 def _stage_file(source, fmt: str, folder: str) -> str:
     """The asset's bytes in ``folder``, named with the extension Blender's importer expects."""
-    os.makedirs(folder)
     suffix = _SUFFIX.get(fmt) or _usd_suffix(source.data[:8])
     path = os.path.join(folder, "asset" + suffix)
     with open(path, "wb") as fh:
@@ -184,41 +202,101 @@ def _usd_suffix(head: bytes) -> str:
     return ".usdz" if head.startswith(b"PK") else ".usda"
 
 
-_GZIP, _ZSTD = b"\x1f\x8b", b"\x28\xb5\x2f\xfd"
-_KIND_OF_REFERENCE = {"blend": "external_libraries"}  # what a reference left unread is counted as
-_MAX_LINKED = 64  # .blend libraries fetched per asset
+_MAX_LINKED = 64  # libraries and caches fetched per asset
 
 
-def _stage_blend(source, folder: str, skipped: dict[str, int]) -> str:
-    """The .blend uncompressed in ``folder`` with its external paths cleared, and the libraries and
-    caches it names relative to itself inside the asset's folder, fetched beside it the same way."""
-    root = source.name if source.name not in (".", "..") else "asset.blend"
-    budget = [source.max_bytes]  # what the uncompressed files may add up to (--max-bytes)
-    todo, staged = [(root, source.data)], {root}
-    while todo:
-        rel, data = todo.pop()
+class _Staging:
+    """A .blend in the private folder ``folder``, with the libraries and caches it names relative to
+    itself inside the asset's folder fetched beside it, and what to clear in each copy."""
+
+    def __init__(self, worker, source, folder: str, skipped: dict[str, int]):
+        self.worker, self.source, self.folder, self.skipped = worker, source, folder, skipped
+        self.root = source.name if source.name not in (".", "..") else "asset.blend"
+        self.budget = source.max_bytes  # what the uncompressed .blend files may add up to (--max-bytes)
+        self.staged: dict[str, str | None] = {}  # asset-relative name -> 'library' (traced), 'cache' or None
+        self.clear: list[dict] = []
+
+    def stage(self) -> tuple[str, list[dict]]:
+        """The path of the staged .blend and the ``clear`` list of the read request."""
+        if not self.worker.ready.get("bat"):
+            raise AssetError(_no_bat(self.worker.ready.get("python") or "python"))
+        if not self._library(self.root, self.source.data):
+            raise AssetError(f"cannot write the .blend into Blender's private folder ({self.root!r})")
+        return self._path(self.root), self.clear
+
+    def _library(self, name: str, data: bytes) -> bool:
+        """Stage and trace the .blend ``name``; False (and nothing staged) when it cannot be traced."""
+        path = self._write(name, data)
+        self.staged[name] = "library" if path else None
+        if path is None:
+            return False
+        reply = self.worker.ask({"op": "trace", "path": path, "max_bytes": self.budget})
+        if reply.get("ok") and int(reply["size"]) > self.budget:
+            reply = {"too_big": True}
+        if not reply.get("ok"):
+            os.unlink(path)
+            self.staged[name] = None
+            if name == self.root:
+                raise AssetError(self._trace_failure(reply))
+            return False
+        self.budget -= int(reply["size"])
+        base, spans = posixpath.dirname(name), []
+        for ref in reply["references"]:
+            if self._follow(ref, base):
+                continue
+            _count(self.skipped, "external_libraries" if ref["kind"] == "library" else "external_files")
+            # any other name inside the asset's folder finds only what is staged in the private folder
+            if ref["kind"] == "library" or _inside(ref["value"], base) is None:
+                spans += ref["spans"]
+        if spans:
+            self.clear.append({"path": path, "spans": spans})
+        return True
+
+    def _trace_failure(self, reply: dict) -> str:
+        if reply.get("too_big"):
+            return f"the .blend uncompressed is over the size guard ({self.source.max_bytes} bytes, --max-bytes)"
+        return f"not a .blend that blender-asset-tracer reads: {_reason(reply, self.folder)}"
+
+    def _follow(self, ref: dict, base: str) -> bool:
+        """Whether the library or cache ``ref`` is (now) staged in the private folder: a library only
+        once traced."""
+        target = _inside(ref["value"], base) if ref["kind"] != "file" else None
+        if target is None:
+            return False
+        if target not in self.staged and len(self.staged) <= _MAX_LINKED:
+            data = self._fetch(target)
+            if data is None:
+                self.staged[target] = None
+            elif ref["kind"] == "library":
+                self._library(target, data)
+            else:
+                self.staged[target] = "cache" if self._write(target, data) else None
+        staged = self.staged.get(target)
+        return staged == "library" if ref["kind"] == "library" else staged is not None
+
+    def _fetch(self, name: str) -> bytes | None:
+        """A companion file through the asset's confined resolver (which reads a URI: Blender's names
+        are not percent-encoded); None when it cannot be read."""
+        if self.source.resolver is None:
+            return None
         try:
-            blend = BlendFile(_inflate(data, budget))
+            return self.source.resolver.get(quote(name, safe="/", errors="surrogateescape"))
         except AssetError:
-            if rel == root:
-                raise
-            _count(skipped, "external_libraries")  # a linked library that is not a readable .blend
-            continue
-        base = posixpath.dirname(rel)
-        for ref in blend.references():
-            target = _inside(ref.value, base) if ref.fetch else None
-            if target is not None and target not in staged and len(staged) <= _MAX_LINKED:
-                data = _fetch(source, target, folder, ref.fetch)
-                if data is not None:
-                    staged.add(target)
-                    if ref.fetch == "blend":
-                        todo.append((target, data))
-            if target is None or target not in staged:
-                blend.clear(ref)
-                if not (ref.packed or ref.secondary):
-                    _count(skipped, _KIND_OF_REFERENCE.get(ref.fetch, "import_nodes" if ref.node else "external_files"))
-        _write(folder, rel, blend.data)
-    return os.path.join(folder, *root.split("/"))
+            return None
+
+    def _path(self, name: str) -> str:
+        return os.path.join(self.folder, *name.split("/"))
+
+    def _write(self, name: str, data: bytes) -> str | None:
+        """``data`` as the private copy of ``name``: its path, or None when it cannot be written there."""
+        path = self._path(name)
+        try:
+            os.makedirs(os.path.dirname(path), exist_ok=True)
+            with open(path, "xb") as fh:
+                fh.write(data)
+        except (OSError, ValueError):
+            return None
+        return path
 
 
 def _count(skipped: dict[str, int], kind: str) -> None:
@@ -236,304 +314,6 @@ def _inside(value: str, base: str) -> str | None:
     return name
 
 
-def _fetch(source, name: str, folder: str, kind: str) -> bytes | None:
-    """A companion file through the asset's confined resolver, written into ``folder`` unless it is a
-    library (staged once its own paths are cleared); None when it cannot be read."""
-    if source.resolver is None:
-        return None
-    try:
-        data = source.resolver.get(name)
-    except AssetError:
-        return None
-    if kind != "blend":
-        try:
-            _write(folder, name, data)
-        except OSError:
-            return None
-    return data
-
-
-def _write(folder: str, name: str, data) -> None:
-    path = os.path.join(folder, *name.split("/"))
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    with open(path, "wb") as fh:
-        fh.write(data)
-
-
-def _inflate(data: bytes, budget: list[int]) -> bytearray:
-    """The bytes of a .blend, uncompressed (gzip: Blender 2.x; zstd: 3.0+), at most ``budget[0]``."""
-    if data.startswith(_GZIP):
-        out = _gunzip(data, budget[0] + 1)
-    elif data.startswith(_ZSTD):
-        out = _unzstd(data, budget[0] + 1)
-    else:
-        out = bytearray(data)
-    if len(out) > budget[0]:
-        raise AssetError(f"the .blend uncompressed is over what is left of the size guard ({budget[0]} bytes, "
-                         "--max-bytes)")
-    budget[0] -= len(out)
-    return out
-
-
-def _gunzip(data: bytes, limit: int) -> bytearray:
-    inflater = zlib.decompressobj(16 + zlib.MAX_WBITS)
-    try:
-        out = bytearray(inflater.decompress(data, limit))
-    except zlib.error as err:
-        raise AssetError(f"a gzip-compressed .blend that does not decompress ({err})") from None
-    return out
-
-
-def _unzstd(data: bytes, limit: int) -> bytearray:
-    import pyarrow as pa
-
-    out = bytearray()
-    try:
-        with pa.input_stream(pa.py_buffer(data), compression="zstd") as stream:
-            while len(out) < limit:
-                chunk = stream.read(min(16 << 20, limit - len(out)))
-                if not chunk:
-                    break
-                out += chunk
-    except (OSError, pa.ArrowException) as err:
-        raise AssetError(f"a zstd-compressed .blend that does not decompress ({err})") from None
-    return out
-
-
-# ---------------------------------------------------------------------------------------------
-# the .blend block structure: enough of it to find and clear the paths a file names
-
-# struct -> its fields that name a file (SDNA's names: Blender renamed some in code, not in files)
-_PATH_FIELDS = {
-    "Library": ("name", "filepath"), "Image": ("name", "filepath"), "ImageView": ("filepath",),
-    "VFont": ("name", "filepath"), "bSound": ("name", "filepath"), "MovieClip": ("name", "filepath"),
-    "Volume": ("filepath",), "CacheFile": ("filepath",), "CacheFileLayer": ("filepath",), "PointCache": ("path",),
-    "OceanModifierData": ("cachepath",), "FluidDomainSettings": ("cache_directory",),
-    "FluidsimSettings": ("surfdataPath",), "MeshCacheModifierData": ("filepath",),
-    "CustomDataExternal": ("filename",), "Strip": ("dir", "dirpath"), "StripData": ("dir", "dirpath"),
-    "StripProxy": ("dir",), "MovieClipProxy": ("dir",), "NodeShaderScript": ("filepath",),
-    "NodeShaderTexIES": ("filepath",), "Camera": ("custom_filepath",),
-    "NodesModifierData": ("simulation_bake_directory", "bake_directory"), "NodesModifierBake": ("directory",),
-}
-# the references that are fetched when they stay inside the asset's folder: libraries and caches
-_FETCH = {"Library": "blend", "CacheFile": "file", "CacheFileLayer": "file", "MeshCacheModifierData": "file"}
-_FILE_SUBTYPES = (1, 2, 3)  # PROP_FILEPATH, PROP_DIRPATH, PROP_FILENAME: a string socket naming a file
-_IMPORT_NODE = b"GeometryNodeImport"  # geometry nodes that read a file (OBJ, PLY, STL, CSV, VDB, ...)
-_REFUSED_NODE = b"LatoRefusedImportNode"
-_MAX_EMBEDDED = 256  # structs naming files embedded in one struct (Blender's own: a few)
-_HEADER = re.compile(rb"BLENDER(?:([_-])([vV])(\d{3})|(\d\d)-(\d\d)([vV])(\d{4}))")
-
-
-@dataclass
-class Reference:
-    """A file a .blend names: ``value`` as written, where it lies in ``BlendFile.data``."""
-
-    struct: str
-    value: str
-    offset: int
-    size: int
-    fetch: str | None = None  # 'blend' or 'file' where it may be fetched from the asset's folder
-    packed: bool = False  # the data is in the file (the path is only its name)
-    node: bool = False  # a geometry-nodes import node (its idname is replaced, not cleared)
-    secondary: bool = False  # another field of the same struct naming the same file (old files' Library)
-
-
-@dataclass
-class _Field:
-    offset: int
-    size: int
-    kind: str  # 'path' (char array), 'ptr_path' (pointer to a string block), 'subtype', 'idname', 'packed'
-    name: str
-
-
-@dataclass
-class BlendFile:
-    """An uncompressed .blend (``data``): its blocks and its SDNA, parsed from the bytes alone.
-
-    Headers 'BLENDER_v' / 'BLENDER-v' (4- or 8-byte pointers, either endianness) and 'BLENDER17-01v'
-    (Blender 4.5+ with large blocks). Raises AssetError when the block structure does not hold.
-    """
-
-    data: bytearray
-    blocks: list = field(default_factory=list)  # (code, sdna index, old address, offset, size, count)
-    _layouts: dict = field(default_factory=dict)
-
-    def __post_init__(self):
-        m = _HEADER.match(self.data, 0, 17)
-        if m is None:
-            raise AssetError("not a .blend file (no 'BLENDER' header)")
-        if m.group(1):
-            self.ptr, big, start, self._large = (4 if m.group(1) == b"_" else 8), m.group(2) == b"V", 12, False
-        else:
-            if m.group(5) != b"01":
-                raise AssetError(f".blend file format {m.group(5).decode()} is not known (Blender too new?)")
-            self.ptr, big, start, self._large = 8, m.group(6) == b"V", int(m.group(4)), True
-        self.end = ">" if big else "<"
-        self._read_blocks(start)
-        self._read_sdna()
-
-    def _read_blocks(self, pos: int) -> None:
-        e, n = self.end, len(self.data)
-        head = (e + "4siqqq", 32) if self._large else ((e + "4siQii", 24) if self.ptr == 8 else (e + "4siIii", 20))
-        while pos + head[1] <= n:
-            if self._large:
-                code, sdna, old, size, count = struct.unpack_from(head[0], self.data, pos)[:5]
-            else:
-                code, size, old, sdna, count = struct.unpack_from(head[0], self.data, pos)
-            if code == b"ENDB":
-                return
-            pos += head[1]
-            if size < 0 or count < 0 or pos + size > n:
-                return  # truncated: Blender stops reading here too
-            self.blocks.append((code, sdna, old, pos, size, count))
-            pos += size
-
-    def _read_sdna(self) -> None:
-        dna = next((b for b in self.blocks if b[0] == b"DNA1"), None)
-        if dna is None:
-            raise AssetError(".blend file without its SDNA block (truncated?)")
-        try:
-            self._parse_sdna(bytes(self.data[dna[3]:dna[3] + dna[4]]))
-        except (struct.error, ValueError, IndexError, UnicodeDecodeError):
-            raise AssetError(".blend file whose SDNA block does not parse") from None
-
-    def _parse_sdna(self, d: bytes) -> None:
-        if d[:8] != b"SDNANAME":
-            raise ValueError("no SDNA")
-        pos, names = _strings(d, 8, self.end)
-        pos, types = _strings(d, _expect(d, pos, b"TYPE"), self.end)
-        pos = _expect(d, pos, b"TLEN")
-        self.type_sizes = struct.unpack_from(f"{self.end}{len(types)}H", d, pos)
-        pos = _expect(d, (pos + 2 * len(types) + 3) & ~3, b"STRC")
-        (n,) = struct.unpack_from(self.end + "i", d, pos)
-        pos += 4
-        self.struct_type, self.struct_fields, self.types = [], [], types
-        for _ in range(n):
-            t, nf = struct.unpack_from(self.end + "hh", d, pos)
-            f = struct.unpack_from(f"{self.end}{2 * nf}H", d, pos + 4)
-            pos += 4 + 4 * nf
-            if t < 0 or t >= len(types) or any(i >= len(types) for i in f[::2]):
-                raise ValueError("a type index out of range")
-            self.struct_type.append(t)
-            self.struct_fields.append([(f[2 * i], names[f[2 * i + 1]]) for i in range(nf)])
-        self.struct_index = {types[t]: i for i, t in enumerate(self.struct_type)}
-
-    def _field_size(self, type_index: int, name: str) -> int:
-        dims = 1
-        for n in re.findall(r"\[(\d+)\]", name):
-            dims *= int(n)
-        return (self.ptr if name.startswith(("*", "(")) else self.type_sizes[type_index]) * dims
-
-    def _layout(self, s: int, depth: int = 0) -> list[_Field]:
-        """The fields of struct ``s`` (embedded structs flattened) that name files, with their offsets."""
-        if s in self._layouts:
-            return self._layouts[s]
-        if depth > 32:
-            raise AssetError(".blend file whose SDNA nests structs too deeply")
-        name, out, offset = self.types[self.struct_type[s]], [], 0
-        paths = _PATH_FIELDS.get(name, ())
-        for t, raw in self.struct_fields[s]:
-            size, base, ptr = self._field_size(t, raw), _field_name(raw), raw.startswith(("*", "("))
-            if base in paths:
-                out.append(_Field(offset, size, "ptr_path" if ptr else "path", name))
-            elif ptr and base == "packedfile":
-                out.append(_Field(offset, size, "packed", name))
-            elif name == "bNodeSocketValueString" and base in ("subtype", "value"):
-                out.append(_Field(offset, size, "subtype" if base == "subtype" else "path", name))
-            elif name == "bNode" and base == "idname":
-                out.append(_Field(offset, size, "idname", name))
-            elif not ptr and self.types[t] in self.struct_index:
-                out += self._embedded(self.struct_index[self.types[t]], offset, size // max(self.type_sizes[t], 1),
-                                      depth)
-            offset += size
-        total = self.type_sizes[self.struct_type[s]]
-        self._layouts[s] = [f for f in out if f.offset + f.size <= total]  # a field past its struct: not read
-        return self._layouts[s]
-
-    def _embedded(self, inner: int, offset: int, count: int, depth: int) -> list[_Field]:
-        """The path fields of ``count`` structs ``inner`` embedded at ``offset``."""
-        fields = [f for f in self._layout(inner, depth + 1) if f.kind != "packed"]
-        if fields and count > _MAX_EMBEDDED:
-            raise AssetError(f".blend file whose SDNA embeds {count} structs naming files in one struct")
-        one = self.type_sizes[self.struct_type[inner]]
-        return [_Field(offset + k * one + f.offset, f.size, f.kind, f.name) for k in range(count) for f in fields]
-
-    def references(self) -> list[Reference]:
-        """Every non-empty file path the file names (and each geometry-nodes import node)."""
-        strings, refs = None, []
-        for code, sdna, _, offset, size, count in self.blocks:
-            layout = self._layout(sdna) if code != b"DNA1" and 0 <= sdna < len(self.struct_type) else []
-            one = self.type_sizes[self.struct_type[sdna]] if layout else 0
-            if one <= 0:
-                continue
-            if strings is None and any(f.kind == "ptr_path" for f in layout):
-                strings = {b[2]: (b[3], b[4]) for b in self.blocks if b[0] == b"DATA"}
-            for k in range(min(count, size // one)):
-                refs += self._instance_refs(layout, offset + k * one, strings)
-        return refs
-
-    def _instance_refs(self, layout: list[_Field], base: int, strings) -> list[Reference]:
-        packed = any(f.kind == "packed" and self._pointer(base + f.offset) for f in layout)
-        subtype = next((self._int(base + f.offset) for f in layout if f.kind == "subtype"), None)
-        refs = []
-        for f in layout:
-            at, size = base + f.offset, f.size
-            if f.kind == "idname":
-                if bytes(self.data[at:at + len(_IMPORT_NODE)]) == _IMPORT_NODE:
-                    refs.append(Reference(f.name, _cstr(self.data[at:at + size]), at, size, node=True))
-                continue
-            if f.kind == "ptr_path":
-                at, size = (strings or {}).get(self._pointer(at), (0, 0))
-            elif f.kind != "path" or (f.name == "bNodeSocketValueString" and subtype not in _FILE_SUBTYPES):
-                continue
-            value = _cstr(self.data[at:at + size]) if size else ""
-            if value and value != "<builtin>":
-                secondary = any(r.struct == f.name and not r.node for r in refs)
-                refs.append(Reference(f.name, value, at, size, _FETCH.get(f.name), packed, secondary=secondary))
-        return refs
-
-    def clear(self, ref: Reference) -> None:
-        """Make the file name nothing (an import node: a node type Blender does not know)."""
-        if ref.node:
-            self.data[ref.offset:ref.offset + ref.size] = _REFUSED_NODE.ljust(ref.size, b"\0")[:ref.size]
-        else:
-            self.data[ref.offset:ref.offset + ref.size] = bytes(ref.size)
-
-    def _pointer(self, at: int) -> int:
-        return struct.unpack_from(self.end + ("Q" if self.ptr == 8 else "I"), self.data, at)[0]
-
-    def _int(self, at: int) -> int:
-        return struct.unpack_from(self.end + "i", self.data, at)[0]
-
-
-def _strings(d: bytes, pos: int, end: str) -> tuple[int, list[str]]:
-    """A count then that many NUL-terminated names from ``pos``; the next 4-aligned position."""
-    (n,) = struct.unpack_from(end + "i", d, pos)
-    pos += 4
-    out = []
-    for _ in range(n):
-        stop = d.index(b"\0", pos)
-        out.append(d[pos:stop].decode("latin-1"))
-        pos = stop + 1
-    return (pos + 3) & ~3, out
-
-
-def _expect(d: bytes, pos: int, tag: bytes) -> int:
-    if d[pos:pos + 4] != tag:
-        raise ValueError(f"no {tag!r}")
-    return pos + 4
-
-
-def _field_name(raw: str) -> str:
-    """An SDNA field's bare name: '*next' -> 'next', 'name[64]' -> 'name', '(*func)()' -> 'func'."""
-    m = re.match(r"[*(]*(\w+)", raw)
-    return m.group(1) if m else raw
-
-
-def _cstr(raw) -> str:
-    return bytes(raw).split(b"\0", 1)[0].decode("utf-8", "surrogateescape")
-
-
 # ---------------------------------------------------------------------------------------------
 # the worker processes
 
@@ -547,14 +327,22 @@ class _Worker:
         self.exe = os.environ.get(ENV, "")
         self.dir = tempfile.mkdtemp(prefix=f"lato-blender-{os.getpid()}-")
         self.proc: subprocess.Popen | None = None
+        self.ready: dict = {}  # the worker's first answer: its Python, BAT's version, Landlock
         self.log = -1
         self.served = 0
         self.memory: int | None = None  # the address space the worker may add (None: unlimited)
+        self.deadline, self.limit_s = math.inf, DEFAULT_TIMEOUT_S
         self._request = None
 
     def alive(self) -> bool:
         """Not started yet, or running (and still the Blender that ``LATO_BLENDER`` names)."""
         return self.exe == os.environ.get(ENV, "") and (self.proc is None or self.proc.poll() is None)
+
+    def begin_asset(self, limit_s: float) -> None:
+        """Start the asset's time (``limit_s`` for all its requests) and, when needed, the worker."""
+        self.limit_s, self.deadline = limit_s, time.monotonic() + limit_s
+        if self.proc is None:
+            self._start()
 
     def new_request_dir(self) -> str:
         self.served += 1
@@ -567,20 +355,23 @@ class _Worker:
             shutil.rmtree(self._request, ignore_errors=True)
             self._request = None
 
-    def ask(self, request: dict, timeout_s: float) -> dict:
-        deadline = time.monotonic() + timeout_s
-        if self.proc is None:
-            self._start(deadline, timeout_s)
-        if self.log >= 0:
-            os.ftruncate(self.log, 0)
+    def ask(self, request: dict) -> dict:
+        """The worker's reply to ``request``; a crash, a time-out or an interrupt stops the worker."""
+        doing = "tracing the file's references" if request.get("op") == "trace" else "reading the file"
         try:
-            self.proc.stdin.write((json.dumps(request) + "\n").encode())
-            self.proc.stdin.flush()
-        except OSError:
-            pass  # it died: the reply below says how
-        return self._reply(deadline, timeout_s)
+            if self.log >= 0:
+                os.ftruncate(self.log, 0)
+            try:
+                self.proc.stdin.write((json.dumps(request) + "\n").encode())
+                self.proc.stdin.flush()
+            except OSError:
+                pass  # it died: the reply below says how
+            return self._reply(doing)
+        except BaseException:
+            self.stop()
+            raise
 
-    def _start(self, deadline: float, timeout_s: float) -> None:
+    def _start(self) -> None:
         log = os.path.join(self.dir, "log")
         self.log = os.open(log, os.O_RDWR | os.O_CREAT | os.O_EXCL | os.O_APPEND, 0o600)
         os.unlink(log)  # kept open only: nothing left behind
@@ -592,18 +383,22 @@ class _Worker:
         except OSError as err:
             self.stop()
             raise AssetError(f"cannot start Blender ({ENV}={self.exe}): {err.strerror or err}") from None
-        ready = self._reply(deadline, timeout_s, f"starting ({ENV}={self.exe})")
-        if not ready.get("ready"):
+        try:
+            self.ready = self._reply(f"starting ({ENV}={self.exe})")
+        except BaseException:
+            self.stop()
+            raise
+        if not self.ready.get("ready"):
             self.stop()
             raise AssetError("Blender started but its worker did not report ready")
 
-    def _reply(self, deadline: float, timeout_s: float, doing: str = "reading the file") -> dict:
+    def _reply(self, doing: str) -> dict:
         fd, line = self.proc.stdout.fileno(), b""
         while not line.endswith(b"\n"):
-            left = deadline - time.monotonic()
+            left = self.deadline - time.monotonic()
             if left <= 0:
                 self.stop()
-                raise AssetError(f"Blender did not finish {doing} within {timeout_s:g} s ({TIMEOUT_ENV}); "
+                raise AssetError(f"Blender did not finish {doing} within {self.limit_s:g} s ({TIMEOUT_ENV}); "
                                  "its worker was stopped")
             ready, _, _ = select.select([fd], [], [], min(left, 0.25))
             if ready:

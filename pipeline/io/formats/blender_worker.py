@@ -1,39 +1,60 @@
 """The worker that runs inside Blender's own interpreter and reads one file at a time for the pipeline.
 
-It never imports the project (Blender pins its own Python and numpy): the standard library, ``bpy``
-and numpy only. Started by ``pipeline.io.formats.blender`` as ``PYTHON_WITH_BPY blender_worker.py
-ARGS`` or ``blender --background --factory-startup --python-exit-code 1 --python blender_worker.py
--- ARGS`` with ARGS ``--parent PID --dir FOLDER [--memory BYTES]``:
+It never imports the project (Blender pins its own Python and numpy): the standard library, ``bpy``,
+numpy and blender-asset-tracer (BAT, Blender Studio's reader of the .blend block structure, GPL like
+Blender, so it runs here only) when installed. Started by ``pipeline.io.formats.blender`` as
+``PYTHON_WITH_BPY blender_worker.py ARGS`` or ``blender --background --factory-startup
+--python-exit-code 1 --python blender_worker.py -- ARGS`` with ARGS ``--parent PID --dir FOLDER
+[--memory BYTES]``:
 
 - it dies with the process that started it (``PR_SET_PDEATHSIG``); with ``--memory`` it may add at
-  most that much address space beyond its start-up (RLIMIT_AS); where the kernel has Landlock,
-  confines itself before the first request: files are read only from Blender's and Python's own
-  folders and the system's (``/usr``, ``/lib*``, ``/etc``, ``/proc``, ``/sys``), and read or written
-  only in FOLDER, the caller's private folder (a path named inside a file cannot reach anything else);
-- requests are JSON lines on stdin, ``{"path", "format", "out"}``; each reply is one JSON line on
-  the original stdout (Blender's own messages go to stderr): ``{"ok": true, "scale_length",
-  "frame", "geometries", "instances", "skipped"}`` with the arrays as .npy files in ``out``:
-  ``g{i}_v.npy`` (n_i, 3) float32 vertices and ``g{i}_f.npy`` (m_i, 3) int32 triangles of geometry
-  i, ``matrices.npy`` (K, 4, 4) float64 world matrices (column vectors) and ``geometry.npy`` (K,)
-  int32 the geometry of each instance; or ``{"ok": false, "reason"}``.
+  most that much address space beyond its start-up (RLIMIT_AS); where the kernel has Landlock (its
+  system calls are known here for x86_64 and aarch64), it confines itself before the first request:
+  files are read only from Blender's and Python's own folders and the system's (``/usr``, ``/lib*``,
+  ``/etc``, ``/proc``, ``/sys``), and read or written only in FOLDER, the caller's private folder (a
+  path named inside a file cannot reach anything else);
+- it first answers ``{"ready", "blender", "python" (its interpreter), "bat" (BAT's version, or null
+  when BAT is not importable), "landlock" (the ABI in force, 0: unconfined)}``; then requests are
+  JSON lines on stdin, each reply one JSON line on the original stdout (Blender's own messages go to
+  stderr), ``{"ok": false, "reason"}`` on failure:
+- ``{"op": "trace", "path", "max_bytes"}``: the .blend at ``path`` opened with BAT (never with
+  Blender), a compressed one (gzip, zstd) replaced by its uncompressed bytes, at most ``max_bytes``
+  (else ``"too_big": true``); the reply lists every external reference BAT traces
+  (``blocks2assets``: libraries, images, fonts, sounds, movie clips, volumes, Alembic caches, the
+  modifiers' caches and bakes, point caches, a mesh's external data, sequencer strips; packed data
+  left out), one file only (BAT's own tracer would open the libraries by their paths):
+  ``{"references": [{"value" (as written), "kind" ('library', 'cache' or 'file'), "spans" ([offset,
+  size] of the bytes that hold it)}], "size"}``;
+- ``{"op": "read", "path", "format", "out", "clear"}``: ``clear`` is ``[{"path", "spans"}]``, the
+  references to make empty (their bytes zeroed) in the private copies before Blender opens them;
+  the reply is ``{"ok": true, "scale_length", "frame", "geometries", "instances", "skipped"}`` with
+  the arrays as .npy files in ``out``: ``g{i}_v.npy`` (n_i, 3) float32 vertices and ``g{i}_f.npy``
+  (m_i, 3) int32 triangles of geometry i, ``matrices.npy`` (K, 4, 4) float64 world matrices (column
+  vectors) and ``geometry.npy`` (K,) int32 the geometry of each instance.
 
 What is read: a .blend is opened with ``wm.open_mainfile(load_ui=False, use_scripts=False)`` (no
 script in a file ever runs); another format is imported into an empty scene by Blender's importer.
-The scene is set to its ``frame_start`` and evaluated as a render would (the depsgraph a render
-engine receives: render visibility, modifiers' render settings, armatures posed at that frame).
-Each mesh instance of ``depsgraph.object_instances`` is sent as its evaluated mesh (``to_mesh``,
-loop triangles: concave ngons triangulated by Blender) and its ``matrix_world``; an evaluated mesh
-shared by several instances is sent once. Curves, text and metaballs (even with geometry), cameras,
-lights, empties, armatures, the other object types and meshes without faces are counted, not read;
-an object of the scene that the render leaves out is counted as ``hidden``.
+Blender evaluates a file as it opens it; in between, a ``load_post`` handler removes the
+geometry-nodes import nodes (``GeometryNodeImport*``: OBJ, PLY, STL, CSV, VDB, text), whose path may
+come from anywhere in a node tree (counted as ``import_nodes``). The scene is set to its
+``frame_start`` and evaluated as a render would (the depsgraph a render engine receives: render
+visibility, modifiers' render settings, armatures posed at that frame). Each mesh instance of
+``depsgraph.object_instances`` is sent as its evaluated mesh (``to_mesh``, loop triangles: concave
+ngons triangulated by Blender) and its ``matrix_world``; an evaluated mesh shared by several
+instances is sent once. Curves, text and metaballs (even with geometry), cameras, lights, empties,
+armatures, the other object types and meshes without faces are counted, not read; an object of the
+scene that the render leaves out is counted as ``hidden``.
 """
 
 from __future__ import annotations
 
 import ctypes
+import errno
 import json
 import os
 import platform
+import shutil
+import signal
 import struct
 import sys
 import time
@@ -50,6 +71,9 @@ _KIND = {"CURVE": "curves", "SURFACE": "curves", "CURVES": "curves", "FONT": "te
          "SPEAKER": "speaker", "LIGHT_PROBE": "light_probe"}
 # formats whose Blender importer opens the files they name by itself: read only under Landlock
 _NEEDS_CONFINEMENT = {"dae", "usd"}
+_IMPORT_NODE = "GeometryNodeImport"  # geometry nodes that read a file by its path
+# BAT's blocks holding a path that may be fetched from the asset's folder: linked libraries and caches
+_FETCHED = {"Library": "library", "CacheFile": "cache", "MeshCacheModifierData": "cache"}
 
 
 def main(argv: list[str]) -> int:
@@ -61,10 +85,14 @@ def main(argv: list[str]) -> int:
 
     _register_engine(bpy)
     _no_image_loading()
+    _remove_import_nodes_on_load(bpy)
+    bat = _import_bat()
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past RLIMIT_FSIZE fails (EFBIG) instead
     if "--memory" in args:
         _limit_memory(int(args["--memory"]))
     confined = _confine(os.path.realpath(args["--dir"]), bpy)
-    _send(replies, {"ready": True, "blender": bpy.app.version_string, "landlock": confined})
+    _send(replies, {"ready": True, "blender": bpy.app.version_string, "python": sys.executable, "bat": bat,
+                    "landlock": confined})
     for line in sys.stdin:
         _send(replies, _handle(bpy, json.loads(line), confined))
     return 0
@@ -106,13 +134,27 @@ def _handle(bpy, request: dict, confined: int) -> dict:
     if fault == "hang":
         time.sleep(1e6)
     try:
+        if request.get("op") == "trace":
+            return {"ok": True, **_trace(request["path"], int(request["max_bytes"]))}
         fmt = request["format"]
         if fmt in _NEEDS_CONFINEMENT and not confined:
             return {"ok": False, "reason": f"Blender reads {fmt} files only where it can be confined to the asset's "
                                           "folder (Linux Landlock, kernel 5.13+), which this machine does not offer"}
+        for copy in request.get("clear", ()):
+            _clear(copy["path"], copy["spans"])
+        _REMOVED.clear()
         _load(bpy, request["path"], fmt)
-        return {"ok": True, **_dump(bpy, request["out"])}
-    except Exception as err:  # every failure of Blender is this file's; the worker goes on to the next
+        if "error" in _REMOVED:
+            raise RuntimeError(f"a geometry-nodes import node could not be removed ({_REMOVED['error']})")
+        result = _dump(bpy, request["out"])
+        if _REMOVED.get("import_nodes"):
+            result["skipped"]["import_nodes"] = _REMOVED["import_nodes"]
+        return {"ok": True, **result}
+    except OSError as err:
+        if err.errno == errno.EFBIG:
+            return {"ok": False, "too_big": True, "reason": "the file uncompressed is over the size given"}
+        return {"ok": False, "reason": " ".join(str(err).split()) or type(err).__name__}
+    except Exception as err:  # every failure of Blender or BAT is this file's; the worker goes on to the next
         return {"ok": False, "reason": " ".join(str(err).split()) or type(err).__name__}
 
 
@@ -259,6 +301,130 @@ def _write_mesh(obj, stem: str) -> bool:
     np.save(stem + "_v.npy", verts.reshape(-1, 3))
     np.save(stem + "_f.npy", tris.reshape(-1, 3))
     return True
+
+
+# ---------------------------------------------------------------------------------------------
+# the references a .blend names (blender-asset-tracer), and clearing them in the private copies
+
+
+def _import_bat() -> str | None:
+    """BAT's version, or None when it is not importable in this Python."""
+    try:
+        import blender_asset_tracer
+        from blender_asset_tracer import blendfile
+        from blender_asset_tracer.trace import blocks2assets  # noqa: F401  (imported before any confinement)
+    except Exception:
+        return None
+    import logging
+
+    logging.getLogger("blender_asset_tracer").setLevel(logging.ERROR)
+    blendfile.set_strict_pointer_mode(False)  # a pointer to no block is no reference, as Blender reads it
+    return str(blender_asset_tracer.__version__)
+
+
+def _trace(path: str, max_bytes: int) -> dict:
+    """The references of the .blend at ``path`` (the private copy); a compressed one is replaced by its
+    uncompressed bytes, which the spans refer to. No file is written past ``max_bytes`` (RLIMIT_FSIZE)."""
+    import pathlib
+    import resource
+
+    from blender_asset_tracer import blendfile
+
+    soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
+    limit = max(1, max_bytes) if hard == resource.RLIM_INFINITY else max(1, min(max_bytes, hard))
+    resource.setrlimit(resource.RLIMIT_FSIZE, (limit, hard))
+    try:
+        with blendfile.BlendFile(pathlib.Path(path)) as bfile:
+            if bfile.is_compressed:
+                _replace_with_uncompressed(bfile.fileobj, path)
+            references = _references(bfile)
+            size = bfile.fileobj.seek(0, os.SEEK_END)
+    finally:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
+    return {"references": references, "size": size}
+
+
+def _replace_with_uncompressed(fileobj, path: str) -> None:
+    """``fileobj`` (BAT's uncompressed copy) written over ``path``."""
+    fileobj.seek(0)
+    with open(path + ".part", "wb") as out:
+        shutil.copyfileobj(fileobj, out, 1 << 20)
+    os.replace(path + ".part", path)
+
+
+def _references(bfile) -> list[dict]:
+    """Every non-empty path BAT traces in this file's own blocks, once per place it is written."""
+    from blender_asset_tracer.trace import asset_holding_blocks, blocks2assets
+
+    found: dict[tuple, dict] = {}
+    for block in asset_holding_blocks(b for b in bfile.blocks if b.code != b"DATA"):
+        for usage in blocks2assets.iter_assets(block):  # spans at once: BAT reuses a block across a bake array
+            value = bytes(usage.asset_path).decode("utf-8", "surrogateescape")
+            spans = _spans(bfile, usage)
+            if value.strip("/") and spans:
+                kind = _FETCHED.get(usage.block.dna_type_name, "file")
+                found.setdefault(tuple(spans[0]), {"value": value, "kind": kind, "spans": spans})
+    return list(found.values())
+
+
+def _spans(bfile, usage) -> list[list[int]]:
+    """[offset, size] of the bytes that hold the path of ``usage`` (a BAT ``BlockUsage``): its field, or
+    the string a pointer field points to."""
+    field = usage.path_full_field or usage.path_dir_field  # a sequencer strip: its folder
+    owner = usage.block
+    if not any(f is field for f in owner.dna_type.fields):
+        owner = _mesh_external(owner)  # BAT names a mesh's external data by the mesh
+    if owner is None:
+        raise ValueError(f"blender-asset-tracer reported a path it cannot place ({usage!r})")
+    if field.name.is_pointer:
+        target = bfile.dereference_pointer(owner.get(field.name.name_only))
+        return [[target.file_offset, target.size]] if target is not None else []
+    return [[owner.file_offset + field.offset, field.size]]
+
+
+def _mesh_external(mesh):
+    """The block of a mesh's external custom data (where BAT read its file name), or None."""
+    if mesh.code != b"ME":
+        return None
+    for layers in (b"ldata", b"fdata"):
+        external = mesh.get_pointer((layers, b"external"), None)
+        if external is not None:
+            return external
+    return None
+
+
+def _clear(path: str, spans: list) -> None:
+    """Zero the bytes of the references ``spans`` (from ``_trace``) in the private copy ``path``."""
+    fd = os.open(path, os.O_RDWR)
+    try:
+        size = os.fstat(fd).st_size
+        for offset, n in spans:
+            if not (0 <= offset and 0 < n and offset + n <= size):
+                raise ValueError(f"a reference to clear lies outside the file ({offset}+{n} of {size} bytes)")
+            os.pwrite(fd, bytes(n), offset)
+    finally:
+        os.close(fd)
+
+
+_REMOVED: dict = {}
+
+
+def _remove_import_nodes_on_load(bpy) -> None:
+    """Once a file is read and before Blender evaluates it (``load_post``), remove every
+    geometry-nodes import node, local or linked (``_REMOVED['import_nodes']`` counts them)."""
+    from bpy.app.handlers import persistent
+
+    @persistent
+    def remove_import_nodes(*_):
+        try:
+            for tree in bpy.data.node_groups:
+                for node in [n for n in tree.nodes if n.bl_idname.startswith(_IMPORT_NODE)]:
+                    tree.nodes.remove(node)
+                    _REMOVED["import_nodes"] = _REMOVED.get("import_nodes", 0) + 1
+        except Exception as err:  # Blender would only print it: the request fails instead
+            _REMOVED["error"] = " ".join(str(err).split()) or type(err).__name__
+
+    bpy.app.handlers.load_post.append(remove_import_nodes)
 
 
 # ---------------------------------------------------------------------------------------------
