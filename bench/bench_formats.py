@@ -40,7 +40,8 @@ for _ in range(repeat):
     mesh = clean_and_normalize(raw.vertices, raw.faces)
     t2 = time.perf_counter()
     loads.append(t1 - t0); norms.append(t2 - t0)
-print(json.dumps({"format": raw.format, "raw_faces": len(raw.faces), "faces": len(mesh.faces), "first": first,
+print(json.dumps({"format": raw.format, "raw_vertices": len(raw.vertices), "raw_faces": len(raw.faces),
+                  "faces": len(mesh.faces), "first": first,
                   "load": min(loads), "normalize": min(norms),
                   "rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
 """
@@ -70,7 +71,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--scenes", default=None)
     ap.add_argument("--faces", type=int, default=100_000)
-    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--repeat", type=int, default=5)
     args = ap.parse_args()
     folder = args.scenes or os.path.join(REPO, "out", f"bench-scenes-{args.faces}")
     if not os.path.isdir(folder):
@@ -82,15 +83,15 @@ def main() -> int:
             continue
         rows.append((name, os.path.getsize(path), measure(path, args.repeat)))
     glb = next((r for n, _, r in rows if n == "scene.glb" and "error" not in r), None)
-    print(f"{'file':<24}{'MB':>7}{'raw faces':>11}{'faces':>9}{'first s':>9}{'load s':>9}{'normalize s':>13}"
-          f"{'x GLB':>7}{'RSS MiB':>9}")
+    print(f"{'file':<24}{'MB':>7}{'raw verts':>11}{'raw faces':>11}{'faces':>9}{'first s':>9}{'load s':>9}"
+          f"{'normalize s':>13}{'x GLB':>7}{'RSS MiB':>9}")
     for name, size, r in rows:
         if "error" in r:
             print(f"{name:<24}{size / 1e6:>7.2f}  failed: {r['error']}")
             continue
         ratio = r["normalize"] / glb["normalize"] if glb else float("nan")
-        print(f"{name:<24}{size / 1e6:>7.2f}{r['raw_faces']:>11,}{r['faces']:>9,}{r['first']:>9.3f}{r['load']:>9.3f}"
-              f"{r['normalize']:>13.3f}{ratio:>7.2f}{r['rss_mib']:>9.0f}")
+        print(f"{name:<24}{size / 1e6:>7.2f}{r['raw_vertices']:>11,}{r['raw_faces']:>11,}{r['faces']:>9,}"
+              f"{r['first']:>9.3f}{r['load']:>9.3f}{r['normalize']:>13.3f}{ratio:>7.2f}{r['rss_mib']:>9.0f}")
     return 0
 
 
