@@ -112,40 +112,46 @@ def filter_rule(info: dict, config: NormalizeConfig) -> str:
 
 def _read_for_id(ref: AssetRef, config: NormalizeConfig) -> tuple[bytes | None, str, str]:
     """(the bytes of an asset named by a URL or inside an archive, None for a local file (its child
-    reads it); the sha256
-    of the asset's bytes, '' when it cannot be hashed; why it cannot be read, '' when it may be)."""
+    reads it); the sha256 of the asset's bytes, '' when it cannot be hashed; why it cannot be read, ''
+    when it may be). An archive member is read here, where the archive's index is kept for its next
+    member (``pipeline.io.archive``)."""
     if ref.error:
         return None, "", ref.error
-    if archive.is_member_path(ref.path):  # read here, where the archive's index is kept for the next member
-        try:
-            data = archive.read_member(ref.path, config.max_bytes)
-        except AssetError as err:
-            return None, "", str(err)
-        return data, hashlib.sha256(data).hexdigest(), ""
-    if not is_url(ref.path):
+    member = archive.is_member_path(ref.path)
+    if not member and not is_url(ref.path):
         return None, _digest(ref.path, config.max_bytes), ""
     try:
-        data = _fetch(ref.path, config)
+        data = _fetch(ref.path, config, _read_member if member else _read_url)
     except AssetError as err:
         return None, "", str(err)
     return data, hashlib.sha256(data).hexdigest(), ""
 
 
-def _fetch(url: str, config: NormalizeConfig) -> bytes:
-    """The bytes of the asset at ``url`` (``read_url``, bounded by ``--max-bytes``), read in this
-    process within the per-asset time limit (``--timeout``; none with ``isolate`` off).
+def _read_url(url: str, config: NormalizeConfig) -> bytes:
+    return read_url(url, config.max_bytes, config.storage_options)
+
+
+def _read_member(path: str, config: NormalizeConfig) -> bytes:
+    return archive.read_member(path, config.max_bytes)
+
+
+def _fetch(url: str, config: NormalizeConfig, read=_read_url) -> bytes:
+    """The bytes of the asset at ``url`` (``read(url, config)``: a URL's, bounded by ``--max-bytes``,
+    or an archive member's), read in this process within the per-asset time limit (``--timeout``; none
+    with ``isolate`` off).
 
     Not in a forked child: a child opens the store anew (about 0.3 s an asset on S3, its client and
-    connections), this process reuses its own. A host that stalls fails the asset when the limit
-    passes; its request is left to end by the store's own timeouts, in a daemon thread."""
+    connections) and would build an archive's index again, this process reuses its own. A host that
+    stalls fails the asset when the limit passes; its request is left to end by the store's own
+    timeouts, in a daemon thread."""
     if not config.isolate:
-        return read_url(url, config.max_bytes, config.storage_options)
+        return read(url, config)
     box = {}
 
     def fetch():
         try:
-            box["data"] = read_url(url, config.max_bytes, config.storage_options)
-        except AssetError as err:  # read_url turns every error of the store into one
+            box["data"] = read(url, config)
+        except AssetError as err:  # every error of the store or archive is one
             box["error"] = err
 
     thread = threading.Thread(target=fetch, name="lato-fetch", daemon=True)

@@ -62,7 +62,8 @@ PIECES_DIR = "pieces"
 CONTENT_LIBRARIES = ("numpy", "numba", "pyarrow", "trimesh", "DracoPy", "pymeshlab", "manifold3d")
 # the modules whose code decides the bytes of the normalize and sample stages
 _STAGE_CODE = ("pipeline/geometry/*.py", "pipeline/format/codec.py", "pipeline/format/schema.py", "pipeline/io/*.py",
-               "pipeline/run/normalize.py", "pipeline/run/topology.py", "pipeline/errors.py")
+               "pipeline/io/formats/*.py", "pipeline/run/normalize.py", "pipeline/run/topology.py",
+               "pipeline/errors.py")
 
 
 class Location(NamedTuple):
