@@ -59,7 +59,8 @@ LOG_SEGMENTS = "log"  # on a store: LOG_SEGMENTS/<12 digits>.jsonl
 SEGMENT_SECONDS = float(os.environ.get("LATO_LOG_SEGMENT_SECONDS", "2"))
 _SEGMENT = re.compile(r"(\d{12})\.jsonl")
 PIECES_DIR = "pieces"
-CONTENT_LIBRARIES = ("numpy", "numba", "pyarrow", "trimesh", "DracoPy", "pymeshlab", "manifold3d")
+CONTENT_LIBRARIES = ("numpy", "numba", "pyarrow", "trimesh", "DracoPy", "pymeshlab", "manifold3d", "mapbox-earcut",
+                     "ufbx", "pycollada", "usd-core", "alembic3d")  # Blender's own version is not known here
 # the modules whose code decides the bytes of the normalize and sample stages
 _STAGE_CODE = ("pipeline/geometry/*.py", "pipeline/format/codec.py", "pipeline/format/schema.py", "pipeline/io/*.py",
                "pipeline/io/formats/*.py", "pipeline/run/normalize.py", "pipeline/run/topology.py",
