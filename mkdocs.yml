@@ -53,6 +53,7 @@ nav:
   - Home: index.md
   - Getting started: getting-started.md
   - Data pipeline: pipeline.md
+  - Formats: formats.md
   - Commands: commands.md
   - On-disk format: format.md
   - Loader contract: loader.md
