@@ -15,7 +15,7 @@ VALUES = ("nan", "inf", "-1", "0")
 
 # (commands, option, value): reason it is a meaningful value, not a mistake
 _ALLOWED = [
-    (("normalize", "shards", "lod"), "--workers", "0", "runs in this process"),
+    (("normalize", "shards", "lod", "encode"), "--workers", "0", "runs in this process"),
     (("normalize", "shards", "lod"), "--min-faces", "0", "filters nothing by face count"),
     (("normalize", "shards", "lod"), "--max-failed", "0", "exit 3 when any asset fails (the default)"),
     (("normalize", "shards", "lod"), "--max-failed", "-1", "documented: never fail the run"),
@@ -29,7 +29,7 @@ _ALLOWED = [
     (("report",), "--sample", "0", "no randomly drawn gallery assets"),
     (("report",), "--worst", "0", "no worst-recall gallery assets"),
     (("report", "train-vae", "generate", "remesh"), "--seed", "0", "the default seed"),
-    (("train-vae",), "--num-workers", "0", "the default: load in the training process"),
+    (("train-vae", "train-flow"), "--num-workers", "0", "the default: load in the training process"),
     (("generate", "remesh"), "--guidance", "0", "documented: guidance off"),
 ]
 ALLOWED = {(cmd, option, value): reason for cmds, option, value, reason in _ALLOWED for cmd in cmds}

@@ -45,8 +45,10 @@ def test_the_check_sees_a_heavy_import():
     assert "trimesh" in _heavy_loaded_by("trimesh")
 
 
+# pipeline.run.executors: the generic executors (in this process, Dask, no stage code): `lato encode`
+# runs its pieces on them as `lato shards` runs its tasks
 READ_SIDE = ("pipeline._cache", "pipeline.errors", "pipeline.format", "pipeline.geometry", "pipeline.eval",
-             "pipeline.loader")
+             "pipeline.loader", "pipeline.run.executors")
 
 
 def _pipeline_imports(path) -> set[str]:

@@ -160,12 +160,15 @@ class DataConfig(Section):
 @dataclass(frozen=True)
 class OptimisationConfig(Section):
     """The ``optimisation`` section: AdamW (no decay on biases and norms) on a linear warm-up + cosine
-    schedule, gradient clipping, an optional EMA of the weights, and how often to log and checkpoint."""
+    schedule, gradient clipping, an optional EMA of the weights, gradient accumulation, and how often to
+    log and checkpoint."""
 
     WHAT = "optimisation"
 
     steps: int = 800                   # optimiser steps in all (the schedule's length)
-    batch_size: int = 2                # assets per step per process
+    batch_size: int = 2                # assets per micro-batch per process
+    accumulate: int = 1                # micro-batches per optimiser step (gradients summed, each loss / accumulate):
+                                       # a step sees batch_size * accumulate * world size assets
     lr: float = 1e-3                   # peak learning rate
     final_lr_ratio: float = 0.1        # the cosine ends at final_lr_ratio * lr
     weight_decay: float = 0.0
@@ -178,8 +181,9 @@ class OptimisationConfig(Section):
     autoencoder_steps: int = 0         # structure flow with an ``autoencoder`` section: its training steps
 
     def __post_init__(self):
-        if self.steps < 1 or self.batch_size < 1:
-            raise ConfigError(f"steps and batch_size must be >= 1, got {self.steps}, {self.batch_size}")
+        if self.steps < 1 or self.batch_size < 1 or self.accumulate < 1:
+            raise ConfigError(f"steps, batch_size and accumulate must be >= 1, got {self.steps}, {self.batch_size}, "
+                              f"{self.accumulate}")
         if self.log_every < 1 or self.checkpoint_every < 1:
             raise ConfigError(f"log_every and checkpoint_every must be >= 1, got {self.log_every}, "
                               f"{self.checkpoint_every}")
@@ -387,8 +391,8 @@ def resume_config(saved: TrainConfig, where: str, config: TrainConfig | str | No
     """The config a resumed run continues with: its own, ``saved`` (read from ``where``), with ``steps``
     applied when given (it re-spans the cosine schedule: a warm restart).
 
-    ``options``: the flat keys the command sets (``steps``, ``batch_size``, ``lr``, ``seed``,
-    ``condition``), None where not given; ``config``: the config given (a name, a .json or a config),
+    ``options``: the flat keys the command sets (``steps``, ``batch_size``, ``accumulate``, ``lr``,
+    ``seed``, ``condition``), None where not given; ``config``: the config given (a name, a .json or a config),
     None where none was. A given option whose value differs from the run's, or a config that differs
     from the run's in a key no option sets, raises ConfigError naming the option and both values."""
     flat = _flat(saved)

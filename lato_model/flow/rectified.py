@@ -92,8 +92,10 @@ def flow_matching_loss(velocity, x0: torch.Tensor, n_samples: int, config: FlowC
     velocity(x_t, t, cond, drop) -> v: the model; x0: (B, ...) dense data, or (N, C) rows of B sparse
     samples with ``rows`` (N,) int64 the sample of each row; cond: (B,) condition or None. Draws
     t ~ logitNormal(m, s) per sample, eps ~ N(0, 1) and the dropped conditions from ``generator``.
-    Returns the scalar MSE against (1 - sigma) eps - x0.
+    Returns the scalar MSE against (1 - sigma) eps - x0. The path and the target are float32 at
+    least (x0 may come from a bf16 autocast encoder).
     """
+    x0 = x0.to(torch.promote_types(x0.dtype, torch.float32))
     t = sample_t(n_samples, mean=config.t_mean, std=config.t_std, generator=generator).to(x0.device)
     eps = torch.randn(x0.shape, generator=generator).to(device=x0.device, dtype=x0.dtype)
     drop = drop_mask(n_samples, config.p_uncond, generator).to(x0.device) if cond is not None else None

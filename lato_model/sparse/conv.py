@@ -59,11 +59,12 @@ class SparseConv3d(nn.Module):
         if f.shape[1] != self.in_channels:
             raise ValueError(f"expected {self.in_channels} input channels, got {f.shape[1]}")
         out = f @ self.weight[CENTER]
+        out = out.to(torch.promote_types(out.dtype, torch.float32))  # the 27 taps summed in float32 (bf16 autocast)
         for k, pair in enumerate(neighbour_map(x)):
             if pair is None or len(pair[0]) == 0:
                 continue
             src, nbr = pair
-            out.index_add_(0, src, f[nbr] @ self.weight[k])
+            out.index_add_(0, src, (f[nbr] @ self.weight[k]).to(out.dtype))
         if self.bias is not None:
             out = out + self.bias
         return x.replace(out)

@@ -127,7 +127,10 @@ def lookup_rows(sorted_keys: torch.Tensor, coords: torch.Tensor, resolution: int
 
 
 def segment_mean(values: torch.Tensor, index: torch.Tensor, n: int) -> torch.Tensor:
-    """(n, C) mean of (K, C) ``values`` over rows grouped by (K,) int64 ``index`` in [0, n); 0 for empty groups."""
-    out = values.new_zeros((n,) + tuple(values.shape[1:])).index_add_(0, index, values)
-    cnt = torch.bincount(index, minlength=n).clamp(min=1).to(values.dtype)
+    """(n, C) mean of (K, C) ``values`` over rows grouped by (K,) int64 ``index`` in [0, n); 0 for empty groups.
+    Summed in float32 at least (bf16 values under autocast give a float32 mean)."""
+    acc = torch.promote_types(values.dtype, torch.float32)
+    out = torch.zeros((n,) + tuple(values.shape[1:]), dtype=acc, device=values.device).index_add_(0, index,
+                                                                                               values.to(acc))
+    cnt = torch.bincount(index, minlength=n).clamp(min=1).to(acc)
     return out / cnt.view(-1, *([1] * (values.ndim - 1)))

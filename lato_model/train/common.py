@@ -9,11 +9,14 @@
   :func:`ema_update`.
 - Logging: :class:`MetricLogger` (CSV, plus TensorBoard when installed), :func:`progress` (tqdm bar
   showing the loss terms).
+- Precision and compilation: :func:`autocast` (``fp32``, or ``bf16`` autocast over fp32 weights),
+  :func:`compile_module` (``torch.compile``, checked first by :func:`check_compile`).
 - Distributed: :func:`init_distributed`, :class:`DistInfo`, :func:`all_reduce_mean`, :func:`barrier`.
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import math
@@ -26,11 +29,17 @@ import torch
 import torch.distributed as dist
 
 CHECKPOINT_FORMAT = "lato-checkpoint-v1"
+PRECISIONS = ("fp32", "bf16")
 
 
 class CheckpointError(ValueError):
     """A checkpoint file that cannot be used (missing, truncated, corrupt, or not ours): a ValueError, so
     a command exits 2 naming the file."""
+
+
+class CompileError(ValueError):
+    """``torch.compile`` cannot run here (no working C++ compiler on CPU, no Triton on CUDA, an unknown
+    backend): a ValueError, so a command exits 2 saying what to install or to leave ``--compile`` out."""
 
 
 # ----------------------------------------------------------------------------- run folders
@@ -167,6 +176,61 @@ def ema_update(ema: torch.nn.Module, model: torch.nn.Module, decay: float) -> No
     """ema <- decay * ema + (1 - decay) * model, parameter by parameter."""
     for e, p in zip(ema.parameters(), model.parameters()):
         e.lerp_(p.detach(), 1.0 - decay)
+
+
+# ----------------------------------------------------------------------------- precision and compilation
+
+
+def device_type(device) -> str:
+    """``cuda`` or ``cpu`` (what ``torch.autocast`` takes) of a device such as ``cuda:1``."""
+    return torch.device(device).type
+
+
+def check_precision(precision: str, device) -> None:
+    """ValueError unless ``precision`` is one of :data:`PRECISIONS` and runs on ``device``."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+    if precision == "bf16" and device_type(device) == "cuda" and not torch.cuda.is_bf16_supported():
+        raise ValueError(f"--precision bf16: {torch.cuda.get_device_name(torch.device(device))} has no bfloat16; "
+                         f"train with --precision fp32")
+
+
+def autocast(precision: str, device):
+    """The context the loss is computed in: nothing for ``fp32``; for ``bf16``, ``torch.autocast`` to
+    bfloat16 on ``device``'s type (matrix products, convolutions and attention in bf16; the weights,
+    their gradients and the optimiser stay float32, so no loss scaling is needed). The losses cast
+    their inputs to float32 themselves, which CPU autocast does not do."""
+    check_precision(precision, device)
+    if precision == "fp32":
+        return contextlib.nullcontext()
+    return torch.autocast(device_type=device_type(device), dtype=torch.bfloat16)
+
+
+def check_compile(device, backend: str = "inductor") -> None:
+    """Compile and run a one-line function on ``device`` with ``backend``; CompileError naming the cause
+    and what to do when torch.compile cannot start (a few seconds the first time, cached after)."""
+    def probe(x):
+        return x * 2.0 + 1.0
+
+    try:
+        out = torch.compile(probe, backend=backend, fullgraph=True)(torch.ones(4, device=device))
+        torch.testing.assert_close(out, torch.full((4,), 3.0, device=device))
+    except Exception as err:
+        what = ("a Triton build matching torch (pip install triton)" if device_type(device) == "cuda" else
+                "a working C++ compiler and the Python headers (apt-get install g++ python3-dev, or point CXX "
+                "at one)")
+        first = next((line for line in str(err).splitlines() if line.strip()), type(err).__name__)
+        raise CompileError(f"--compile: torch.compile ({backend}) cannot run on {device} ({first}); it needs "
+                           f"{what}; or train without --compile") from err
+
+
+def compile_module(module: torch.nn.Module, backend: str = "inductor") -> torch.nn.Module:
+    """``torch.compile(module)`` with dynamic shapes (the number of active voxels, hence of rows,
+    differs from batch to batch; the sparse ops' data-dependent steps break the graph there and run
+    eagerly). Compilation happens at the first call: run :func:`check_compile` before. The compiled
+    module shares ``module``'s parameters; save and load ``module`` itself (its ``state_dict`` keys
+    carry no ``_orig_mod.`` prefix)."""
+    return torch.compile(module, backend=backend, dynamic=True)
 
 
 # ----------------------------------------------------------------------------- logging

@@ -1,24 +1,34 @@
 """One training loop for every model: a :class:`Task` says how its model is built, where its batches
 come from and how a batch becomes a loss; :class:`Trainer` owns the rest.
 
-Each step: the task's batch -> its loss terms -> backward -> gradient clipping -> AdamW step on a
-linear warm-up + cosine schedule -> EMA update (``optimisation.ema_decay`` > 0). Across processes
-(``torchrun``; gloo on CPU, nccl on GPUs) the model is wrapped in DistributedDataParallel and the
-logged terms are averaged over ranks. The main process writes the run folder: the task's JSON files
-(``config.json``), ``log.csv`` (one row per ``log_every`` steps and at the last step, plus
-TensorBoard under ``tb/`` when it is installed) and the checkpoint (model, EMA weights, optimiser,
-schedule, RNG, the batch source's state, step; every ``checkpoint_every`` steps and when the call
-ends). ``resume`` continues from the checkpoint exactly: the same weights, optimiser state and data
-position as a run that was never stopped, and the log rows after the checkpoint are written again.
+Each step: ``optimisation.accumulate`` micro-batches, each the task's batch -> its loss terms ->
+backward of loss / accumulate (summing the gradients) -> gradient clipping -> AdamW step on a linear
+warm-up + cosine schedule -> EMA update (``optimisation.ema_decay`` > 0). Across processes
+(``torchrun``; gloo on CPU, nccl on GPUs) the model is wrapped in DistributedDataParallel (gradients
+are all-reduced on the last micro-batch only, ``no_sync`` before) and the logged terms, each the mean
+over the step's micro-batches, are averaged over ranks. The main process writes the run folder: the
+task's JSON files (``config.json``), ``log.csv`` (one row per ``log_every`` steps and at the last
+step, plus TensorBoard under ``tb/`` when it is installed) and the checkpoint (model, EMA weights,
+optimiser, schedule, RNG, the batch source's state, step, and under ``extra["trainer"]`` the
+precision and compilation of the call that wrote it; every ``checkpoint_every`` steps and when the
+call ends). ``resume`` continues from the checkpoint exactly: the same weights, optimiser state and
+data position as a run that was never stopped, and the log rows after the checkpoint are written again.
 
-Batch sources: :class:`LoaderBatches` streams a ``pipeline.loader`` loader epoch after epoch (its
-``state_dict`` goes into the checkpoint); :class:`StepBatches` draws step ``s``'s assets (and the
-generator the loss then draws its noise from) from a generator seeded by (seed, s, rank), so it
-needs no state to resume.
+Runtime options of a :class:`Trainer` (not part of the config; a resume may change them):
+``precision`` ``fp32`` or ``bf16`` (the loss computed under bfloat16 autocast, the weights and the
+optimiser float32: ``common.autocast``) and ``compile`` (the model's forward through
+``torch.compile``, dynamic shapes; checkpoints and the EMA hold the plain module).
+
+Batch sources give ``batch(step, micro=0)``, micro-batch ``micro`` of step ``step``, and a
+``state_dict``. :class:`LoaderBatches` streams a ``pipeline.loader`` loader epoch after epoch (each
+call the next batch; its ``state_dict`` goes into the checkpoint); :class:`StepBatches` draws the
+assets of micro-batch k of step s (and the generator the loss then draws its noise from) from a
+generator seeded by (seed, s, rank, k), so it needs no state to resume.
 """
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import math
 import os
@@ -32,8 +42,12 @@ from lato_model.train.common import (
     DistInfo,
     MetricLogger,
     all_reduce_mean,
+    autocast,
     barrier,
+    check_compile,
+    check_precision,
     check_run_dir,
+    compile_module,
     cosine_schedule,
     ema_update,
     format_terms,
@@ -64,7 +78,8 @@ class LoaderBatches:
         self.rank, self.world_size = rank, world_size
         self._stream = None
 
-    def batch(self, step: int):
+    def batch(self, step: int, micro: int = 0):
+        """The loader's next batch (``step`` and ``micro`` are not needed: the loader's position is its state)."""
         if self._stream is None:
             self._stream = self._epochs()
         return next(self._stream)
@@ -92,9 +107,13 @@ class LoaderBatches:
         self.loader.load_state_dict(state)
 
 
-def step_generator(seed: int, step: int, rank: int = 0) -> torch.Generator:
-    """The generator of step ``step`` on rank ``rank``."""
-    return torch.Generator().manual_seed((seed * 1_000_003 + step) * 1009 + rank)
+def step_generator(seed: int, step: int, rank: int = 0, micro: int = 0) -> torch.Generator:
+    """The generator of micro-batch ``micro`` of step ``step`` on rank ``rank``. Micro-batch 0 is the
+    step's own generator; micro-batch k > 0 is seeded by the k-th 62-bit draw of it."""
+    gen = torch.Generator().manual_seed((seed * 1_000_003 + step) * 1009 + rank)
+    if micro:
+        gen = torch.Generator().manual_seed(int(torch.randint(1 << 62, (micro,), generator=gen)[-1]))
+    return gen
 
 
 def pick(n_items: int, batch_size: int, gen: torch.Generator) -> list[int]:
@@ -105,16 +124,17 @@ def pick(n_items: int, batch_size: int, gen: torch.Generator) -> list[int]:
 
 
 class StepBatches:
-    """Step ``s``'s batch over ``n_items`` in-memory items: ``(indices, generator)``, the generator seeded
-    by (seed, s, rank) and already past the draw of the indices (the loss draws its noise from it)."""
+    """Micro-batch k of step ``s`` over ``n_items`` in-memory items: ``(indices, generator)``, the
+    generator :func:`step_generator` (seed, s, rank, k) already past the draw of the indices (the loss
+    draws its noise from it)."""
 
     def __init__(self, n_items: int, batch_size: int, seed: int, rank: int = 0):
         if n_items < 1:
             raise ValueError("no training items")
         self.n_items, self.batch_size, self.seed, self.rank = n_items, batch_size, seed, rank
 
-    def batch(self, step: int) -> tuple[list[int], torch.Generator]:
-        gen = step_generator(self.seed, step, self.rank)
+    def batch(self, step: int, micro: int = 0) -> tuple[list[int], torch.Generator]:
+        gen = step_generator(self.seed, step, self.rank, micro)
         return pick(self.n_items, self.batch_size, gen), gen
 
     def state_dict(self) -> None:
@@ -153,8 +173,10 @@ class Task:
         raise NotImplementedError
 
     def loss(self, net, batch, step: int, device: str) -> dict:
-        """The loss terms of one batch: ``loss`` (minimised) and any others to show and log, each a
-        scalar tensor. ``net`` is the model, DDP-wrapped across processes."""
+        """The loss terms of one (micro-)batch: ``loss`` (minimised) and any others to show and log,
+        each a scalar tensor. ``net`` is the model, DDP-wrapped across processes, compiled with
+        ``compile``; with ``precision`` bf16 this runs under autocast, so the loss itself should be
+        computed in float32 (cast the model's outputs)."""
         raise NotImplementedError
 
     def run_files(self) -> dict:
@@ -185,12 +207,22 @@ class TrainResult:
 
 
 class Trainer:
-    """Trains ``task`` into the run folder ``out_dir`` (see the module)."""
+    """Trains ``task`` into the run folder ``out_dir`` (see the module). ``precision``: ``fp32`` or
+    ``bf16`` (autocast of the loss, float32 weights); ``compile``: run the model through
+    ``torch.compile`` (True: the inductor backend; a string names another backend)."""
 
     def __init__(self, task: Task, out_dir: str, *, info: DistInfo = DistInfo(), show_progress: bool = True,
-                 tensorboard: bool = True):
+                 tensorboard: bool = True, precision: str = "fp32", compile: bool | str = False):
+        check_precision(precision, info.device)
         self.task, self.out_dir, self.info = task, out_dir, info
         self.show_progress, self.tensorboard = show_progress, tensorboard
+        self.precision = precision
+        self.backend = ("inductor" if compile is True else compile) or None
+
+    @property
+    def runtime(self) -> dict:
+        """How this trainer runs (recorded in each checkpoint's ``extra["trainer"]``)."""
+        return {"precision": self.precision, "compile": self.backend, "world_size": self.info.world_size}
 
     @property
     def checkpoint_path(self) -> str:
@@ -207,6 +239,8 @@ class Trainer:
         new optimiser, schedule and data order."""
         task, opt, info = self.task, self.task.optimisation, self.info
         self.check(resume)
+        if self.backend:
+            check_compile(info.device, self.backend)
         torch.manual_seed(task.init_seed)  # the same initial weights on every rank (DDP broadcasts them too)
         model = task.build_model().to(info.device)
         source = task.batches(info)
@@ -230,10 +264,12 @@ class Trainer:
         if info.is_main:
             for name, doc in task.run_files().items():
                 write_json(os.path.join(self.out_dir, name), doc)
-        net = model
+        ddp = net = model
         if info.distributed:
-            net = torch.nn.parallel.DistributedDataParallel(
+            ddp = net = torch.nn.parallel.DistributedDataParallel(
                 model, device_ids=[info.device] if info.device.startswith("cuda") else None)
+        if self.backend:
+            net = compile_module(net, self.backend)
 
         end = opt.steps if stop_after is None else min(opt.steps, step + stop_after)
         bar = progress(opt.steps, step, enabled=self.show_progress and info.is_main,
@@ -243,9 +279,8 @@ class Trainer:
         t_start = t_window = time.perf_counter()
         model.train()
         while step < end:
-            terms = task.loss(net, source.batch(step), step, info.device)
             optimizer.zero_grad(set_to_none=True)
-            terms["loss"].backward()
+            terms = self._accumulate(net, ddp, source, step, opt.accumulate)
             grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), max_norm)
             optimizer.step()
             schedule.step()
@@ -264,15 +299,31 @@ class Trainer:
                 t_window, logged = now, step
             if step % opt.checkpoint_every == 0 or step in (opt.steps, end):
                 if info.is_main:
+                    extra = {"trainer": self.runtime, **({"ema": ema.state_dict()} if ema is not None else {})}
                     save_checkpoint(self.checkpoint_path, model=model, optimizer=optimizer, scheduler=schedule,
                                     step=step, loader_state=source.state_dict(), config=task.checkpoint_config(),
-                                    extra={"ema": ema.state_dict()} if ema is not None else None)
+                                    extra=extra)
                 if info.distributed:
                     barrier()
         bar.close()
         logger.close()
         return TrainResult(task.what, model, ema, opt.steps, step - start, last_loss,
                            (time.perf_counter() - t_start) / max(step - start, 1), self.out_dir)
+
+    def _accumulate(self, net, ddp, source, step: int, accumulate: int) -> dict:
+        """Forward and backward ``accumulate`` micro-batches of ``step``, each loss scaled by 1 / accumulate
+        (DDP all-reduces on the last one only); returns each term's mean over them, detached."""
+        total: dict = {}
+        for micro in range(accumulate):
+            batch = source.batch(step, micro=micro) if micro else source.batch(step)
+            hold = self.info.distributed and micro < accumulate - 1  # all-reduce with the last micro-batch
+            with ddp.no_sync() if hold else contextlib.nullcontext():
+                with autocast(self.precision, self.info.device):
+                    terms = self.task.loss(net, batch, step, self.info.device)
+                (terms["loss"].float() / accumulate).backward()
+            for k, v in terms.items():
+                total[k] = total.get(k, 0.0) + v.detach().float() / accumulate
+        return total
 
     def _load_weights(self, model: torch.nn.Module, run_dir: str) -> None:
         """The weights of the run ``run_dir`` into ``model``; ValueError naming both configs when the

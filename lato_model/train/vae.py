@@ -80,8 +80,8 @@ def load_run(run_dir: str, map_location="cpu") -> tuple[TVoxelVAE, dict]:
 
 def run_config(out_dir: str, cfg: TrainConfig | str | None = None, *, resume: bool = False, init: str | None = None,
                **options) -> TrainConfig:
-    """The config a VAE run in ``out_dir`` trains with. ``options``: ``steps``, ``batch_size``, ``lr``,
-    ``seed`` (None: not given). Resuming a run that saved its config: that config
+    """The config a VAE run in ``out_dir`` trains with. ``options``: ``steps``, ``batch_size``,
+    ``accumulate``, ``lr``, ``seed`` (None: not given). Resuming a run that saved its config: that config
     (:func:`~lato_model.configs.resume_config`: ``steps`` re-spans the schedule; any other option, or a
     ``cfg`` that differs from the run's, is refused naming it). Otherwise ``cfg`` (a config, a name or
     a .json; None: the ``init`` run's config, else ``compact``) with ``options`` applied."""
@@ -94,22 +94,24 @@ def run_config(out_dir: str, cfg: TrainConfig | str | None = None, *, resume: bo
 
 
 def train_vae(manifest: str, cfg: TrainConfig | str | None, out_dir: str, *, steps: int | None = None,
-              batch_size: int | None = None, lr: float | None = None, resume: bool = False, seed: int | None = None,
-              num_workers: int = 0, device: str | None = None, show_progress: bool = True,
-              dist_info: DistInfo | None = None, stop_after: int | None = None,
-              init: str | None = None) -> TVoxelVAE:
+              batch_size: int | None = None, accumulate: int | None = None, lr: float | None = None,
+              resume: bool = False, seed: int | None = None, num_workers: int = 0, device: str | None = None,
+              show_progress: bool = True, dist_info: DistInfo | None = None, stop_after: int | None = None,
+              init: str | None = None, precision: str = "fp32", compile: bool | str = False) -> TVoxelVAE:
     """Train (or, with ``resume``, continue) a VAE in ``out_dir`` for ``steps`` optimiser steps in
     total (default: the config's). ``cfg``: a VAE config, a config name or None (see
     :func:`run_config`: a resumed run takes its own saved config, and refuses a ``cfg``, ``batch_size``,
-    ``lr`` or ``seed`` that differs from it). ``seed`` (default: the config's) draws the initial weights
-    and the data order. Every rank reads its share of each global batch through the loader; rank 0
-    writes the log and checkpoints. ``stop_after`` ends this call after that many steps of the schedule
-    (as an interruption would). ``init`` (a VAE run folder) fine-tunes: a new run starts from that run's
-    weights, with its own optimiser, schedule and data order (a resumed run takes everything from its
-    own checkpoint). Returns the model."""
+    ``accumulate``, ``lr`` or ``seed`` that differs from it). ``seed`` (default: the config's) draws the
+    initial weights and the data order. Every rank reads its share of each global batch through the
+    loader; rank 0 writes the log and checkpoints. ``stop_after`` ends this call after that many steps
+    of the schedule (as an interruption would). ``init`` (a VAE run folder) fine-tunes: a new run starts
+    from that run's weights, with its own optimiser, schedule and data order (a resumed run takes
+    everything from its own checkpoint). ``precision`` and ``compile``: how the loop runs
+    (:class:`~lato_model.train.trainer.Trainer`; a resume may change them). Returns the model."""
     check_run_dir(out_dir, CHECKPOINT_FILE, resume, VAETask.what)
-    cfg = run_config(out_dir, cfg, resume=resume, init=init, steps=steps, batch_size=batch_size, lr=lr, seed=seed)
+    cfg = run_config(out_dir, cfg, resume=resume, init=init, steps=steps, batch_size=batch_size,
+                     accumulate=accumulate, lr=lr, seed=seed)
     info = dist_info or init_distributed(device=device)
     task = VAETask(cfg, manifest, num_workers=num_workers)
-    trainer = Trainer(task, out_dir, info=info, show_progress=show_progress)
+    trainer = Trainer(task, out_dir, info=info, show_progress=show_progress, precision=precision, compile=compile)
     return trainer.fit(resume=resume, stop_after=stop_after, init_from=init).model

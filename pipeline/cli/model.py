@@ -11,12 +11,15 @@ import os
 from pipeline.cli.options import (
     UsageError,
     add_face_rule_option,
+    add_storage_options,
     non_negative_int,
     positive_int,
     positive_real,
     real,
     seed,
     set_threads,
+    storage_options,
+    whole,
 )
 
 
@@ -28,24 +31,55 @@ def cmd_train_vae(args) -> int:
         raise UsageError(f"--init {args.init} is not a VAE run folder (no {CONFIG_FILE})")
     # no --config: a resumed run's own, else the init run's, else compact; --seed's default 0 for a new run
     seed = args.seed if args.seed is not None or args.resume else 0
-    model = train_vae(args.manifest, args.config, args.out, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
-                      resume=args.resume, seed=seed, num_workers=args.num_workers, device=args.device,
-                      show_progress=not args.quiet, init=args.init)
+    model = train_vae(args.manifest, args.config, args.out, steps=args.steps, batch_size=args.batch_size,
+                      accumulate=args.accumulate, lr=args.lr, resume=args.resume, seed=seed,
+                      num_workers=args.num_workers, device=args.device, show_progress=not args.quiet, init=args.init,
+                      precision=args.precision, compile=args.compile)
     print(f"trained {model.config.name} VAE ({sum(p.numel() for p in model.parameters()):,} parameters); "
           f"run in {args.out}")
     return 0
 
 
 def cmd_train_flow(args) -> int:
-    from lato_model.train.flow import train_flow_from_manifest
+    from lato_model.train.flow import train_flow_from_args
 
     set_threads(args)
-    result = train_flow_from_manifest(args.kind, args.manifest, args.vae, args.out, config=args.config,
-                                      steps=args.steps, batch_size=args.batch_size, resume=args.resume,
-                                      show_progress=not args.quiet, device=args.device, condition=args.condition)
+    if args.kind == "latent" and args.manifest:
+        raise UsageError("the latent flow trains on a latent set, not on a dataset: encode it first with `lato encode "
+                         "--vae RUN --data M --out LATENTS`, then give --latents LATENTS (and no --manifest)")
+    if args.kind == "structure" and args.latents:
+        raise UsageError("the structure flow trains on a dataset's active voxels: give --manifest M and --vae RUN, "
+                         "not --latents")
+    result = train_flow_from_args(args.kind, args.out, manifest=args.manifest, vae=args.vae, latents=args.latents,
+                                  config=args.config, steps=args.steps, batch_size=args.batch_size,
+                                  resume=args.resume, show_progress=not args.quiet, device=args.device,
+                                  condition=args.condition, num_workers=args.num_workers,
+                                  storage_options=storage_options(args), accumulate=args.accumulate,
+                                  precision=args.precision, compile=args.compile)
     print(f"{result.what}: {result.steps_run} steps run ({result.steps} in all), final loss {result.final_loss:.4f}, "
           f"{result.sec_per_step:.2f} s/step; run in {result.out_dir}")
     return 0
+
+
+def cmd_encode(args) -> int:
+    from lato_model.infer.encode import EncodeOptions, encode_dataset
+
+    devices = tuple(d.strip() for d in (args.devices or "").split(",") if d.strip())
+    if devices and (args.workers or args.scheduler):
+        raise UsageError("--devices runs one process per device; leave --workers and --scheduler out")
+    options = EncodeOptions(args.vae, args.data, args.out, workers=args.workers, scheduler=args.scheduler,
+                            devices=devices, threads=args.threads, storage_options=storage_options(args),
+                            show_progress=not args.quiet)
+    summary = encode_dataset(options)
+    for s in summary["skipped"]:
+        print(f"skipped {s['asset_id'] or '-'}: {s['reason']}")
+    for f in summary["failed"]:
+        print(f"FAILED {f['shard']}: {f['reason']}")
+    done = (f"wrote {summary['manifest']}" if summary["manifest"] else
+            f"{len(summary['failed'])} shard(s) failed; no manifest written (run the same command again to retry)")
+    print(f"encoded {summary['assets']} assets ({summary['pieces_run']} shard(s) encoded, {summary['pieces_reused']} "
+          f"reused, {len(summary['skipped'])} skipped) in {summary['seconds']:.1f} s; {done}")
+    return 1 if summary["failed"] else 0
 
 
 def cmd_reconstruct(args) -> int:
@@ -126,6 +160,21 @@ def _sampler_options(p: argparse.ArgumentParser) -> None:
                         f"(default {DEFAULT_FACE_RULE})")
 
 
+def add_trainer_options(p: argparse.ArgumentParser) -> None:
+    """``--precision``, ``--compile`` (how the loop runs: ``Trainer``'s ``precision`` and ``compile``)
+    and ``--accumulate`` (the config's ``optimisation.accumulate``, refused on --resume when it differs)."""
+    g = p.add_argument_group("trainer")
+    g.add_argument("--precision", choices=("fp32", "bf16"), default="fp32",
+                   help="fp32, or bf16: the forward and loss under bfloat16 autocast, the weights and optimiser "
+                        "float32 (default fp32; a resume may change it)")
+    g.add_argument("--compile", action="store_true",
+                   help="run the model through torch.compile (dynamic shapes; on CPU it needs a C++ compiler; the "
+                        "first steps are slow while it compiles; checkpoints stay plain)")
+    g.add_argument("--accumulate", type=positive_int, default=None, metavar="N",
+                   help="micro-batches per optimiser step, their gradients summed: a step sees N x --batch-size "
+                        "assets per process (default: the config's, 1)")
+
+
 def add_commands(sub) -> None:
     from lato_model.configs import available  # JSON files only: no torch at parser build time
 
@@ -157,7 +206,35 @@ def add_commands(sub) -> None:
     p.add_argument("--device", default=None,
                    help="torch device (default: cuda:LOCAL_RANK when available, else cpu)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_trainer_options(p)
     p.set_defaults(func=cmd_train_vae)
+
+    p = sub.add_parser(
+        "encode", help="encode a dataset with a trained VAE into a latent set (the latent flow's data)",
+        description="Encode every ok asset of a `lato shards` run with the frozen VAE of RUN: OUT/latents/*.parquet "
+                    "(the posterior's mean and log-variance per active voxel, with coordinates, asset id and vertex "
+                    "count; one file per shard of the dataset) and OUT/latents.json (the VAE's config, checkpoint "
+                    "step and sha256, checksums, the per-channel latent statistics). Resumable: the same command "
+                    "after an interruption encodes only what is not done. The files are the same whatever "
+                    "--workers or --devices.")
+    p.add_argument("--vae", required=True, metavar="RUN", help="VAE run folder (`lato train-vae`)")
+    p.add_argument("--data", required=True, metavar="DIR",
+                   help="the dataset: a `lato shards` --out folder or its manifest.json (a path or an fsspec URL)")
+    p.add_argument("--out", required=True, metavar="OUT", help="latent set folder to write (a path or an fsspec URL)")
+    g = p.add_argument_group("execution")
+    g.add_argument("--workers", type=whole(0, rule=">= 0 (0 runs in this process)"), default=0,
+                   help="Dask worker processes on a LocalCluster, each encoding whole shards; 0 runs in this process "
+                        "(default 0)")
+    g.add_argument("--scheduler", metavar="tcp://HOST:PORT", default=None,
+                   help="encode on an existing cluster started with `dask scheduler` / `dask worker` (torch on the "
+                        "workers: the `torch` extra)")
+    g.add_argument("--devices", metavar="cuda:0,cuda:1", default=None,
+                   help="one process per device, each taking the next shard as it finishes one")
+    g.add_argument("--threads", type=positive_int, default=1,
+                   help="torch threads per process (default 1: the workers are the parallelism)")
+    g.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_storage_options(p)
+    p.set_defaults(func=cmd_encode)
 
     p = sub.add_parser(
         "reconstruct", help="encode and decode assets with a trained VAE; mesh files and metrics",
@@ -179,16 +256,20 @@ def add_commands(sub) -> None:
     p.set_defaults(func=cmd_reconstruct)
 
     p = sub.add_parser(
-        "train-flow", help="train the structure or the latent (T-voxel) flow on a manifest",
-        description="Train a rectified flow from a `lato shards` run: `structure` (occupancy of the VAE's base grid) "
-                    "or `latent` (the frozen VAE's latents on the active voxels, conditioned on log n_vertices). "
-                    "Writes RUN/config.json, checkpoint.pt and log.csv; --resume continues exactly.")
+        "train-flow", help="train the structure flow on a dataset, or the latent (T-voxel) flow on a latent set",
+        description="Train a rectified flow, its data streamed through the loader: `structure` (occupancy of the "
+                    "VAE's base grid, from a `lato shards` run: --manifest and --vae) or `latent` (the frozen VAE's "
+                    "latents on the active voxels, conditioned on log n_vertices, from a latent set of `lato "
+                    "encode`: --latents). Writes RUN/config.json, checkpoint.pt and log.csv; --resume continues "
+                    "exactly. Data-parallel: `torchrun --nproc_per_node N -m pipeline.cli train-flow ...`.")
     p.add_argument("kind", choices=("structure", "latent"))
-    p.add_argument("--manifest", required=True, metavar="M",
-                   help="manifest.json of a `lato shards` run (or its folder)")
-    p.add_argument("--vae", required=True, metavar="RUN",
-                   help="VAE run folder (its base resolution and levels; the latent flow encodes with it). The "
-                        "structure flow also takes a VAE config name (tiny, compact, paper)")
+    p.add_argument("--manifest", default=None, metavar="M",
+                   help="structure: manifest.json of a `lato shards` run (or its folder; a path or an fsspec URL)")
+    p.add_argument("--latents", default=None, metavar="LATENTS",
+                   help="latent: a latent set made by `lato encode` (its folder or latents.json; a path or a URL)")
+    p.add_argument("--vae", default=None, metavar="RUN",
+                   help="structure: the VAE run folder whose base resolution and levels it works at, or a VAE config "
+                        "name (tiny, compact, paper). latent: optional, checked to be the set's VAE")
     p.add_argument("--out", required=True, metavar="RUN2", help="run folder to write")
     p.add_argument("--config", default=None,
                    help="flow config: tiny, compact, paper or a .json (default compact; with --resume, the run's own)")
@@ -201,10 +282,14 @@ def add_commands(sub) -> None:
     p.add_argument("--resume", action="store_true",
                    help="continue the run in --out from its checkpoint, with its saved config: --steps may re-span "
                         "the schedule, any other option that differs from the run's is refused")
-    p.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    p.add_argument("--num-workers", type=non_negative_int, default=0, help="DataLoader worker processes (default 0)")
+    p.add_argument("--device", default=None,
+                   help="torch device (default: cuda:LOCAL_RANK when available, else cpu)")
     p.add_argument("--threads", type=positive_int, default=None,
                    help="torch CPU threads (default: torch's; 1 is much faster on a busy shared CPU)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_trainer_options(p)
+    add_storage_options(p)
     p.set_defaults(func=cmd_train_flow)
 
     p = sub.add_parser(

@@ -40,8 +40,9 @@ WRITES: dict[str, tuple[Writes, ...]] = {
     "normalize": (Writes(("inputs",)),),
     "shards": (Writes(("inputs",), unless="dry_run_filters"),),
     "lod": (Writes(("inputs",), walked=True),),
+    "encode": (Writes(("vae", "data")),),
     "train-vae": (Writes(("manifest", "init")),),
-    "train-flow": (Writes(("manifest", "vae")),),
+    "train-flow": (Writes(("manifest", "vae", "latents")),),
     "reconstruct": (Writes(("run", "manifest")),),
     "generate": (Writes(("vae", "structure", "latent")),),
     "report": (_file(("dir", "oracle")), _file(("dir", "oracle", "out"), "--screenshot")),
@@ -74,6 +75,7 @@ def check_outputs(args) -> None:
     """Raise OutDirError when an output of ``args.command`` breaks a rule (reads only)."""
     from pipeline.cli.options import storage_options
     from pipeline.format.outputs import check_output_file, check_output_folder, kind_of
+    from pipeline.format.storage import is_remote, open_output
 
     label = f"`lato {args.command}`"
     for w, path in _writes(args):
@@ -87,7 +89,8 @@ def check_outputs(args) -> None:
             check_out_dir(open_output(path, storage_options(args)), writes_shards=args.command == "shards",
                           force=args.force, inputs=inputs)
         else:
-            check_output_folder(path, kind_of(args.command), label, inputs=inputs, force=getattr(args, "force", None),
+            check_output_folder(open_output(path, storage_options(args)) if is_remote(path) else path,
+                                kind_of(args.command), label, inputs=inputs, force=getattr(args, "force", None),
                                 resume=getattr(args, "resume", False), walked=w.walked)
 
 

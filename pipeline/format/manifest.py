@@ -196,6 +196,24 @@ def parse_manifest(data: dict, location: str) -> Manifest:
         assets_file=str(data.get("assets_file", "assets.parquet")), raw=data)
 
 
+def code_version() -> str:
+    """What wrote a manifest's bytes: the package version plus the git commit of this checkout when
+    there is one."""
+    import subprocess
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        v = version("lato-data")
+    except PackageNotFoundError:
+        v = "0+unknown"
+    try:
+        sha = subprocess.run(["git", "rev-parse", "--short=12", "HEAD"], cwd=os.path.dirname(__file__),
+                             capture_output=True, text=True, timeout=5).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        sha = ""
+    return f"{v}+g{sha}" if sha else v
+
+
 def manifest_json(*, config: dict, config_hash: str, files: dict[str, list[dict]], asset_counts: dict[str, int],
                   points: int, code_version: str, stage_code_version: str, libraries: dict) -> dict:
     """The manifest of a finished run, as the JSON object ``write_manifest`` writes.

@@ -10,6 +10,7 @@ dataset            normalize, shards        manifest.json, assets.parquet    run
                                                                              _work/
 LOD set            lod                      lod.jsonl                        manifest.jsonl, meshes/,
                                                                              _work/
+latent set         encode                   latents.json                     latents/, _work/
 training run       train-vae, train-flow    checkpoint.pt, autoencoder.pt    config.json, log.csv, tb/
 reconstruction     reconstruct              metrics.jsonl                    one mesh file per asset
 generated set      generate                 generated.jsonl                  generated-NN.obj|glb
@@ -30,7 +31,7 @@ The rules (:func:`check_output_folder`, :func:`check_output_file`; each breach r
 - A command deletes only files of its own names (the dataset commands: see ``pipeline.run.outdir``).
 - The advisory lock file :data:`LOCK_FILE` (``pipeline.format.lock``) belongs to every kind: no rule
   counts it as a file of unknown origin, and no manifest lists it.
-- Only a dataset may be written to object storage (an fsspec URL such as ``s3://bucket/prefix``,
+- Only a dataset or a latent set may be written to object storage (an fsspec URL such as ``s3://bucket/prefix``,
   ``pipeline.format.storage``); any other output is a local path, and a URL there is refused.
 """
 
@@ -91,9 +92,10 @@ LOD_SET = OutputKind("LOD set", ("lod",), ("lod.jsonl",), (r"manifest\.jsonl",),
                      (layout.MESHES_DIR, layout.WORK_DIR))
 TRAINING_RUN = OutputKind("training run", ("train-vae", "train-flow"), ("checkpoint.pt", "autoencoder.pt"),
                           (r"config\.json", r"log\.csv"), ("tb",))
+LATENT_SET = OutputKind("latent set", ("encode",), ("latents.json",), (), ("latents", layout.WORK_DIR))
 RECONSTRUCTION = OutputKind("reconstruction", ("reconstruct",), ("metrics.jsonl",), (r"[^/]+\.(obj|glb)",), ())
 GENERATED = OutputKind("generated set", ("generate",), ("generated.jsonl",), (r"generated-\d+\.(obj|glb)",), ())
-KINDS = (DATASET, LOD_SET, TRAINING_RUN, RECONSTRUCTION, GENERATED)
+KINDS = (DATASET, LOD_SET, LATENT_SET, TRAINING_RUN, RECONSTRUCTION, GENERATED)
 
 
 def is_lock_name(rel: str) -> bool:
@@ -182,9 +184,9 @@ def _check_store_folder(store: Store, kind: OutputKind, label: str, *, inputs=()
     if store.local:  # a Store of a local folder: the local rules
         check_output_folder(store.root, kind, label, inputs=inputs, force=force)
         return
-    if kind is not DATASET:
-        raise OutDirError(f"--out {out!r}: {label} writes a local folder; only `lato normalize` and `lato shards` "
-                          "write to object storage (give a local path)")
+    if kind not in (DATASET, LATENT_SET):
+        raise OutDirError(f"--out {out!r}: {label} writes a local folder; only `lato normalize`, `lato shards` and "
+                          "`lato encode` write to object storage (give a local path)")
     if store.isfile(""):
         raise OutDirError(f"--out {out!r} is an object, not a folder (prefix): give --out a folder")
     for item in inputs:

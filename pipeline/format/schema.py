@@ -257,10 +257,15 @@ def _cell(text: str) -> str:
 
 
 def format_doc() -> str:
-    """Markdown tables of every column (generated into docs/format.md)."""
+    """Markdown tables of every column (generated into docs/format.md): a dataset's tables, then a
+    latent set's (``lato encode``)."""
+    from pipeline.format.latents import LATENT_ROW_GROUP, LATENTS_SCHEMA_VERSION, latent_fields
+
     out = []
+    latent = (f"latents/*.parquet (a latent set, schema_version {LATENTS_SCHEMA_VERSION}, "
+              f"{LATENT_ROW_GROUP} rows per row group)")
     for title, fields in (("assets.parquet", _ASSET_FIELDS), ("meshes/*.parquet", _MESH_FIELDS),
-                          ("shards/*.parquet", _SHARD_FIELDS)):
+                          ("shards/*.parquet", _SHARD_FIELDS), (latent, latent_fields())):
         out.append(f"#### `{title}`\n\n| column | type | meaning |\n|---|---|---|")
         out.extend(f"| `{n}` | {t} | {_cell(d)} |" for n, t, d in fields)
         out.append("")

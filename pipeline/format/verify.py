@@ -14,7 +14,8 @@ import os
 import stat
 
 from pipeline.format import schema as fmt
-from pipeline.format.layout import ASSETS_FILE
+from pipeline.format.latents import LATENT_SCHEMA, LATENTS_MANIFEST, load_latents_manifest, set_identity
+from pipeline.format.layout import ASSETS_FILE, MANIFEST_FILE
 from pipeline.format.manifest import FileEntry, Manifest, ManifestError, confine, load_manifest
 from pipeline.format.storage import Store, open_output
 
@@ -25,6 +26,8 @@ def verify(out_dir: str | Store, storage_options: dict | None = None) -> list[st
     """Problems found, one line each naming the file; empty when everything matches. ``out_dir``: a
     folder, an fsspec URL (``storage_options`` passed to fsspec) or a Store."""
     store = open_output(out_dir, storage_options)
+    if store.isfile(LATENTS_MANIFEST) and not store.isfile(MANIFEST_FILE):
+        return verify_latents(store)
     try:
         manifest = load_manifest(out_dir if store.local else store)
     except ManifestError as err:
@@ -48,6 +51,27 @@ def verify(out_dir: str | Store, storage_options: dict | None = None) -> list[st
         fmt.check_schema(store.read_schema(ASSETS_FILE), fmt.ASSETS_SCHEMA, assets)
     except (OSError, ValueError) as err:
         problems.append(f"{assets}: {err}")
+    return problems
+
+
+def verify_latents(store: Store) -> list[str]:
+    """``verify`` of a latent set (``lato encode``): each shard against ``latents.json`` (checksum,
+    rows, row groups, schema), its totals and its identity against its own file list."""
+    try:
+        manifest = load_latents_manifest(store.join(LATENTS_MANIFEST) if store.local else store.url,
+                                         store.storage_options)
+    except ManifestError as err:
+        return [str(err)]
+    path = manifest.location
+    problems = [f"{path}: unknown file list {kind!r}" for kind in manifest.raw.get("files") or {} if kind != "latents"]
+    for entry in manifest.shards:
+        problems += _check_entry(store, path, entry, LATENT_SCHEMA)
+    files = manifest.raw["files"]["latents"]
+    if set_identity(str(manifest.vae.get("checkpoint_sha256", "")), files) != manifest.identity:
+        problems.append(f"{path}: identity differs from the one its VAE and files give (an edited manifest)")
+    totals = manifest.raw.get("totals") or {}
+    if totals.get("assets") != manifest.rows:
+        problems.append(f"{path}: totals.assets {totals.get('assets')} but the files listed hold {manifest.rows} rows")
     return problems
 
 

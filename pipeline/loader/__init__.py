@@ -9,7 +9,8 @@ from pipeline.loader.collate import collate_sparse
 from pipeline.loader.dataloader import MeshDataLoader
 from pipeline.loader.dataset import StreamingMeshDataset
 from pipeline.loader.items import ItemOptions, build_item
+from pipeline.loader.latents import StreamingLatentDataset, collate_latents
 from pipeline.loader.shards import LoaderError, ShardError
 
-__all__ = ["StreamingMeshDataset", "MeshDataLoader", "collate_sparse", "ItemOptions", "build_item", "LoaderError",
-           "ShardError"]
+__all__ = ["StreamingMeshDataset", "StreamingLatentDataset", "MeshDataLoader", "collate_sparse", "collate_latents",
+           "ItemOptions", "build_item", "LoaderError", "ShardError"]

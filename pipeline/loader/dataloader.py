@@ -6,12 +6,12 @@ from __future__ import annotations
 from torch.utils.data import DataLoader
 
 from pipeline.loader.collate import collate_sparse
-from pipeline.loader.dataset import Skipped, StreamingMeshDataset
+from pipeline.loader.dataset import ShardDataset, Skipped
 
 
 class MeshDataLoader(DataLoader):
     """``DataLoader(dataset, batch_size, num_workers, collate_fn=collate_sparse)`` over a
-    ``StreamingMeshDataset``, with ``state_dict()`` / ``load_state_dict()``.
+    ``StreamingMeshDataset`` (or ``StreamingLatentDataset``), with ``state_dict()`` / ``load_state_dict()``.
 
     How the count is kept: the dataset deals each rank's items to the workers in chunks of
     ``batch_size``, in the order the DataLoader takes batches from its workers (round-robin), so
@@ -26,10 +26,10 @@ class MeshDataLoader(DataLoader):
     dataset would miss ``set_epoch`` and ``load_state_dict``).
     """
 
-    def __init__(self, dataset: StreamingMeshDataset, batch_size: int = 1, num_workers: int = 0,
+    def __init__(self, dataset: ShardDataset, batch_size: int = 1, num_workers: int = 0,
                  collate_fn=collate_sparse, **kwargs):
-        if not isinstance(dataset, StreamingMeshDataset):
-            raise TypeError("MeshDataLoader takes a StreamingMeshDataset")
+        if not isinstance(dataset, ShardDataset):
+            raise TypeError("MeshDataLoader takes a StreamingMeshDataset or a StreamingLatentDataset")
         if kwargs.get("persistent_workers"):
             raise ValueError("persistent_workers=True would keep a stale copy of the dataset's epoch and position")
         for key in ("sampler", "batch_sampler", "shuffle", "drop_last"):

@@ -1,4 +1,5 @@
-"""``StreamingMeshDataset``: a torch IterableDataset over a run's manifest (local or fsspec URL)."""
+"""``StreamingMeshDataset``: a torch IterableDataset over a run's manifest (local or fsspec URL), on
+``ShardDataset``, the order, split, state and error rules it shares with the latent set's dataset."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ import numpy as np
 import torch
 from torch.utils.data import IterableDataset, get_worker_info
 
+from pipeline.format import schema as fmt
 from pipeline.format.manifest import Manifest, load_manifest
 from pipeline.loader.items import ItemOptions, build_item
 from pipeline.loader.order import epoch_order, rank_positions, worker_positions
@@ -28,53 +30,29 @@ SKIPPED = Skipped()
 _ORDER_KEYS = ("seed", "shuffle", "block_row_groups", "shuffle_window", "num_samples")
 
 
-class StreamingMeshDataset(IterableDataset):
-    """Items of every asset of a ``lato shards`` run, streamed from its shards.
+class ShardDataset(IterableDataset):
+    """Items of every row of a manifest's shards, streamed one row group at a time: the epoch order,
+    the rank and worker split, the exact state and ``on_error`` shared by every dataset here. A
+    subclass gives the rows' ``columns()`` and turns a row into an item (``build``).
 
-    manifest: path or URL of ``manifest.json`` (or of its folder); ``storage_options`` go to fsspec.
-    seed, shuffle, block_row_groups, shuffle_window: the epoch order (``pipeline.loader.order``);
-        ``shuffle=False`` gives manifest order.
-    rank, world_size: this process's share; default from ``torch.distributed`` when initialised
-        (build the dataset, or iterate it once, after ``init_process_group``), else 0 and 1.
-    drop_last: every rank gets the same count (the tail is dropped) when True;
-        when False (default) some ranks get one item fewer.
-    batch_size: the DataLoader's batch size; each rank's items go to its DataLoader workers in
-        chunks of this size (``MeshDataLoader`` sets it), so batches come out in the global order.
-    points_per_asset, base_resolution, levels, feature_layout, resample, n_knn, n_random, augment:
-        read-time options (``pipeline.loader.items``).
-    verify: sha256 of each shard against the manifest on its first open in a process.
-    on_error: "raise" (a LoaderError naming the file or asset) or "skip" (warn, count in ``stats``;
-        a skipped item counts as consumed, as a yielded one does).
-
-    Memory: a worker holds the rows it still has to yield from the row groups it has read; with
-    the block order that is at most about ``block_row_groups * 4 + shuffle_window`` rows divided
-    by the number of consumers (ranks x workers), plus one row group being read.
+    manifest: a parsed manifest (``shards``, ``url``, ``location``); schema, row_group: what its
+    shards hold and their rows per row group. in_memory: read every row group once, here, and serve
+    the epochs from memory (the same items in the same order as streaming them).
     """
 
-    def __init__(self, manifest: str | Manifest, *, seed: int = 0, shuffle: bool = True, rank: int | None = None,
-                 world_size: int | None = None, drop_last: bool = False, batch_size: int = 1,
-                 points_per_asset: int | None = None, base_resolution: int | None = None, levels: int | None = None,
-                 feature_layout: str = "lato", resample: bool = False, n_knn: int = 8, n_random: int = 8,
-                 augment: bool = False, verify: bool = True, on_error: str = "raise",
-                 storage_options: dict | None = None, block_row_groups: int = 8, shuffle_window: int = 16):
+    def __init__(self, manifest, *, schema, row_group: int, seed: int = 0, shuffle: bool = True,
+                 rank: int | None = None, world_size: int | None = None, drop_last: bool = False,
+                 batch_size: int = 1, verify: bool = True, on_error: str = "raise",
+                 storage_options: dict | None = None, block_row_groups: int = 8, shuffle_window: int = 16,
+                 in_memory: bool = False):
         super().__init__()
-        self.manifest = manifest if isinstance(manifest, Manifest) else load_manifest(manifest, storage_options)
+        self.manifest = manifest
         if on_error not in ON_ERROR:
             raise ValueError(f"on_error must be one of {ON_ERROR}, got {on_error!r}")
         if block_row_groups < 1 or shuffle_window < 0 or batch_size < 1:
             raise ValueError("block_row_groups and batch_size must be >= 1, shuffle_window >= 0")
         for entry in self.manifest.shards:
             self.manifest.url(entry)  # a path out of the manifest's folder is refused here, naming it
-        sample = self.manifest.sample_config
-        if sample is None or not self.manifest.shards:
-            raise LoaderError(f"{self.manifest.location}: the run has no shards (a normalize-only run, or no ok asset)")
-        self.options = ItemOptions(points_per_asset=points_per_asset, base_resolution=base_resolution, levels=levels,
-                                   feature_layout=feature_layout, resample=resample, n_knn=n_knn, n_random=n_random,
-                                   augment=augment, n_points=int(sample.get("n_points") or 0),
-                                   edge_fraction=float(sample.get("edge_fraction") or 0.0),
-                                   point_dilation=sample.get("point_dilation"))
-        if not resample and sample.get("samples") is False:
-            raise LoaderError(f"{self.manifest.location}: shards were written with --no-samples; pass resample=True")
         self.seed, self.shuffle, self.drop_last = int(seed), bool(shuffle), bool(drop_last)
         self.block_row_groups, self.shuffle_window = int(block_row_groups), int(shuffle_window)
         self.batch_size = int(batch_size)
@@ -84,16 +62,28 @@ class StreamingMeshDataset(IterableDataset):
         self._resolve_world()
         self.verify, self.on_error = verify, on_error
         self.storage_options = dict(storage_options or {})
-        self._reader = ShardReader(self.manifest, self.storage_options, verify)
-        sizes = [row_group_sizes(e, self.manifest.location) for e in self.manifest.shards]
+        self._reader = ShardReader(self.manifest, self.storage_options, verify, schema=schema, row_group=row_group)
+        sizes = [row_group_sizes(e, self.manifest.location, row_group) for e in self.manifest.shards]
         self._rg_sizes = np.concatenate(sizes) if sizes else np.zeros(0, np.int64)
-        self._rg_shard = np.concatenate([np.full(len(s), i) for i, s in enumerate(sizes)])
-        self._rg_local = np.concatenate([np.arange(len(s)) for s in sizes])
+        self._rg_shard = np.concatenate([np.full(len(s), i) for i, s in enumerate(sizes)]) if sizes else self._rg_sizes
+        self._rg_local = np.concatenate([np.arange(len(s)) for s in sizes]) if sizes else self._rg_sizes
         self._rg_start = np.concatenate([[0], np.cumsum(self._rg_sizes)])
         self.num_samples = int(self._rg_start[-1])
         self.epoch, self._start, self._consumed = 0, 0, 0
         self.mark_skipped = False  # MeshDataLoader's workers' copies: yield SKIPPED for a skipped item
         self.stats = {"items": 0, "skipped_items": 0, "skipped_shards": 0, "max_rows_held": 0}
+        self._memory = None
+        if in_memory:
+            columns = self.columns()
+            self._memory = {g: self._reader.read_row_group(int(self._rg_shard[g]), int(self._rg_local[g]), columns)
+                            for g in range(len(self._rg_sizes))}
+
+    def columns(self) -> list[str]:
+        raise NotImplementedError
+
+    def build(self, row: dict, epoch: int):
+        """The item of one row (ValueError / IndexError: a bad row, per ``on_error``)."""
+        raise NotImplementedError
 
     # ----------------------------------------------------------------- rank and worker
 
@@ -202,7 +192,7 @@ class StreamingMeshDataset(IterableDataset):
             pending.setdefault(g, []).append(a)
         held: dict[int, dict] = {}
         bad_shards: set[int] = set()
-        columns = self.options.columns()
+        columns = self.columns()
         for a, g in zip(assets.tolist(), rg_of.tolist()):
             shard = int(self._rg_shard[g])
             if shard in bad_shards:
@@ -224,7 +214,7 @@ class StreamingMeshDataset(IterableDataset):
                 self.stats["max_rows_held"] = max(self.stats["max_rows_held"], len(held))
             row = held.pop(a)
             try:
-                item = build_item(row, self.options, self.seed, epoch)
+                item = self.build(row, epoch)
             except (ValueError, IndexError) as err:
                 msg = f"shard {self.manifest.url(self.manifest.shards[shard])}, asset {row.get('asset_id')}: {err}"
                 if self.on_error == "raise":
@@ -239,13 +229,68 @@ class StreamingMeshDataset(IterableDataset):
     def _read(self, g: int, wanted: list[int], columns: list[str]) -> dict[int, dict]:
         """Rows ``wanted`` (asset indices) of global row group ``g``, copied out of the group when
         only some are needed so the rest of it is freed."""
-        table = self._reader.read_row_group(int(self._rg_shard[g]), int(self._rg_local[g]), columns)
+        if self._memory is not None:
+            table = self._memory[g]
+        else:
+            table = self._reader.read_row_group(int(self._rg_shard[g]), int(self._rg_local[g]), columns)
         local = [a - int(self._rg_start[g]) for a in wanted]
         if len(local) < table.num_rows:
             table = table.take(local)
             local = list(range(len(local)))
         rows = table_rows(table)
         return {a: rows[i] for a, i in zip(wanted, local)}
+
+
+class StreamingMeshDataset(ShardDataset):
+    """Items of every asset of a ``lato shards`` run, streamed from its shards.
+
+    manifest: path or URL of ``manifest.json`` (or of its folder); ``storage_options`` go to fsspec.
+    seed, shuffle, block_row_groups, shuffle_window: the epoch order (``pipeline.loader.order``);
+        ``shuffle=False`` gives manifest order.
+    rank, world_size: this process's share; default from ``torch.distributed`` when initialised
+        (build the dataset, or iterate it once, after ``init_process_group``), else 0 and 1.
+    drop_last: every rank gets the same count (the tail is dropped) when True;
+        when False (default) some ranks get one item fewer.
+    batch_size: the DataLoader's batch size; each rank's items go to its DataLoader workers in
+        chunks of this size (``MeshDataLoader`` sets it), so batches come out in the global order.
+    points_per_asset, base_resolution, levels, feature_layout, resample, n_knn, n_random, augment:
+        read-time options (``pipeline.loader.items``).
+    verify: sha256 of each shard against the manifest on its first open in a process.
+    on_error: "raise" (a LoaderError naming the file or asset) or "skip" (warn, count in ``stats``;
+        a skipped item counts as consumed, as a yielded one does).
+
+    Memory: a worker holds the rows it still has to yield from the row groups it has read; with
+    the block order that is at most about ``block_row_groups * 4 + shuffle_window`` rows divided
+    by the number of consumers (ranks x workers), plus one row group being read.
+    """
+
+    def __init__(self, manifest: str | Manifest, *, seed: int = 0, shuffle: bool = True, rank: int | None = None,
+                 world_size: int | None = None, drop_last: bool = False, batch_size: int = 1,
+                 points_per_asset: int | None = None, base_resolution: int | None = None, levels: int | None = None,
+                 feature_layout: str = "lato", resample: bool = False, n_knn: int = 8, n_random: int = 8,
+                 augment: bool = False, verify: bool = True, on_error: str = "raise",
+                 storage_options: dict | None = None, block_row_groups: int = 8, shuffle_window: int = 16):
+        manifest = manifest if isinstance(manifest, Manifest) else load_manifest(manifest, storage_options)
+        sample = manifest.sample_config
+        if sample is None or not manifest.shards:
+            raise LoaderError(f"{manifest.location}: the run has no shards (a normalize-only run, or no ok asset)")
+        self.options = ItemOptions(points_per_asset=points_per_asset, base_resolution=base_resolution, levels=levels,
+                                   feature_layout=feature_layout, resample=resample, n_knn=n_knn, n_random=n_random,
+                                   augment=augment, n_points=int(sample.get("n_points") or 0),
+                                   edge_fraction=float(sample.get("edge_fraction") or 0.0),
+                                   point_dilation=sample.get("point_dilation"))
+        if not resample and sample.get("samples") is False:
+            raise LoaderError(f"{manifest.location}: shards were written with --no-samples; pass resample=True")
+        super().__init__(manifest, schema=fmt.SHARD_SCHEMA, row_group=fmt.SHARD_ROW_GROUP, seed=seed, shuffle=shuffle,
+                         rank=rank, world_size=world_size, drop_last=drop_last, batch_size=batch_size, verify=verify,
+                         on_error=on_error, storage_options=storage_options, block_row_groups=block_row_groups,
+                         shuffle_window=shuffle_window)
+
+    def columns(self) -> list[str]:
+        return self.options.columns()
+
+    def build(self, row: dict, epoch: int) -> dict:
+        return build_item(row, self.options, self.seed, epoch)
 
 
 def _dist_ready() -> bool:

@@ -29,10 +29,9 @@ _VERIFIED: set = set()  # (url, sha256, size, version) checked in this process (
 _OPEN_FILES = 4
 
 
-def row_group_sizes(entry: FileEntry, where: str) -> np.ndarray:
-    """(row_groups,) rows per row group of a shard the runner wrote (``SHARD_ROW_GROUP`` rows each,
-    the last one holds the rest); the sizes are checked against the file's footer when it is opened."""
-    per = fmt.SHARD_ROW_GROUP
+def row_group_sizes(entry: FileEntry, where: str, per: int = fmt.SHARD_ROW_GROUP) -> np.ndarray:
+    """(row_groups,) rows per row group of a shard the runner wrote (``per`` rows each, the last one
+    holds the rest); the sizes are checked against the file's footer when it is opened."""
     if entry.rows == 0:
         return np.zeros(0, np.int64)
     if entry.row_groups != math.ceil(entry.rows / per):
@@ -45,10 +44,14 @@ def row_group_sizes(entry: FileEntry, where: str) -> np.ndarray:
 
 class ShardReader:
     """Reads row groups of one manifest's shards. ``verify``: sha256 of each shard against the
-    manifest on its first open in this process. ``stats`` counts bytes and files."""
+    manifest on its first open in this process. ``stats`` counts bytes and files. ``schema`` and
+    ``row_group``: what the shards hold and their rows per row group (a dataset's shards by default;
+    a latent set's, ``pipeline.format.latents``)."""
 
-    def __init__(self, manifest: Manifest, storage_options: dict | None = None, verify: bool = True):
+    def __init__(self, manifest: Manifest, storage_options: dict | None = None, verify: bool = True, *,
+                 schema=fmt.SHARD_SCHEMA, row_group: int = fmt.SHARD_ROW_GROUP):
         self.manifest = manifest
+        self.schema, self.row_group = schema, int(row_group)
         self.storage_options = dict(storage_options or {})
         self.verify = verify
         self._files: OrderedDict = OrderedDict()
@@ -113,14 +116,14 @@ class ShardReader:
         raw = self._open_raw(url)
         try:
             pf = pq.ParquetFile(raw, pre_buffer=self.manifest.is_remote)  # one range request per row group remotely
-            fmt.check_schema(pf.schema_arrow, fmt.SHARD_SCHEMA, url)
+            fmt.check_schema(pf.schema_arrow, self.schema, url)
         except ValueError as err:
             raw.close()
             raise ShardError(f"shard {url}: {err}") from None
         except Exception as err:  # noqa: BLE001 - any Arrow error here means an unreadable file
             raw.close()
             raise ShardError(f"shard {url}: not a readable Parquet file ({err})") from None
-        want = row_group_sizes(entry, self.manifest.location)
+        want = row_group_sizes(entry, self.manifest.location, self.row_group)
         got = np.array([pf.metadata.row_group(i).num_rows for i in range(pf.metadata.num_row_groups)], np.int64)
         if not np.array_equal(want, got):
             raw.close()

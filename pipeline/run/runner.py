@@ -37,7 +37,7 @@ from pipeline.format import schema as fmt
 from pipeline.format.codec import SampleConfig, warm_up
 from pipeline.format.ids import derive_asset_id
 from pipeline.format.layout import file_digest
-from pipeline.format.manifest import manifest_json, write_manifest
+from pipeline.format.manifest import code_version, manifest_json, write_manifest
 from pipeline.format.storage import Store, open_output
 from pipeline.geometry.neardup import NearDuplicateIndex, descriptor
 from pipeline.io import archive
@@ -1021,23 +1021,6 @@ def _version_of(packed: dict, previous: dict | None) -> str | None:
     if isinstance(entry, dict) and entry.get("sha256") == previous.get("sha256"):
         return entry.get("version")
     return None
-
-
-def code_version() -> str:
-    """Package version plus the git commit of this checkout when there is one."""
-    import subprocess
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        v = version("lato-data")
-    except PackageNotFoundError:
-        v = "0+unknown"
-    try:
-        sha = subprocess.run(["git", "rev-parse", "--short=12", "HEAD"], cwd=os.path.dirname(__file__),
-                             capture_output=True, text=True, timeout=5).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        sha = ""
-    return f"{v}+g{sha}" if sha else v
 
 
 def _manifest(totals: dict, files: dict, config: RunConfig) -> dict:

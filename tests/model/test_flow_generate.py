@@ -206,7 +206,8 @@ def test_train_flow_command_from_a_manifest(tmp_path, run_dir):  # noqa: F811 (t
     assert main(["train-flow", "structure", "--manifest", manifest, "--vae", "tiny", "--config", "tiny",
                  "--steps", "2", "--out", str(out), "--quiet"]) == 0
     doc = json.loads((out / "config.json").read_text())
-    assert doc["base_resolution"] == 16 and doc["n_assets"] == 14 and (out / "checkpoint.pt").exists()
+    assert doc["base_resolution"] == 16 and doc["data"]["assets"] == 14 and (out / "checkpoint.pt").exists()
+    assert "asset_ids" not in doc and len(doc["data"]["shards_sha256"]) == 64
     assert main(["train-flow", "structure", "--manifest", manifest, "--vae", "tiny", "--config", "tiny",
                  "--steps", "2", "--out", str(out), "--quiet"]) == 2  # exists: needs --resume
     assert main(["train-flow", "structure", "--manifest", manifest, "--vae", "tiny", "--config", "tiny",
@@ -222,10 +223,13 @@ def test_train_flow_command_from_a_manifest(tmp_path, run_dir):  # noqa: F811 (t
     assert json.loads((out / "config.json").read_text())["train"]["model"]["condition"] == "none"
     assert load_flow_run(str(out), "structure").model.c_embed is None
     vae = _vae_run(tmp_path / "vae")
-    out = tmp_path / "l"
-    assert main(["train-flow", "latent", "--manifest", manifest, "--vae", vae, "--config", "tiny",
+    out, latents = tmp_path / "l", tmp_path / "latents"
+    assert main(["encode", "--vae", vae, "--data", manifest, "--out", str(latents), "--quiet"]) == 0
+    assert main(["train-flow", "latent", "--latents", str(latents), "--config", "tiny",
                  "--steps", "2", "--out", str(out), "--quiet"]) == 0
     doc = json.loads((out / "config.json").read_text())
     assert len(doc["latent_stats"]["std"]) == 8 and all(s > 0 for s in doc["latent_stats"]["std"])
-    assert main(["train-flow", "latent", "--manifest", manifest, "--vae", "tiny", "--config", "tiny",
-                 "--steps", "2", "--out", str(tmp_path / "x"), "--quiet"]) == 2  # needs a trained VAE run
+    identity = json.loads((latents / "latents.json").read_text())["identity"]
+    assert doc["vae"] == vae and doc["data"]["identity"] == identity
+    assert main(["train-flow", "latent", "--latents", str(latents), "--vae", str(tmp_path), "--config", "tiny",
+                 "--steps", "2", "--out", str(tmp_path / "x"), "--quiet"]) == 2  # not the set's VAE

@@ -1,6 +1,8 @@
 """Flow models and training on tiny configs: shapes, adaLN zero-init, the loss falls, the
 autoencoder-latent structure flow, config errors (exact resume: test_trainer.py)."""
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -22,9 +24,11 @@ from lato_model.models.structure_flow import (
 )
 from lato_model.sparse import SparseTensor
 from lato_model.train.flow import (
+    AssetData,
     FlowAsset,
     LatentTask,
     StructureTask,
+    asset_batch,
     build_model,
     check_resumed_data,
     load_flow_run,
@@ -91,7 +95,7 @@ def test_loss_falls_over_a_few_steps(kind):
     idx = [0, 1, 2]
 
     def loss(gen):
-        return task.loss(model, (idx, gen), 0, "cpu")["loss"]
+        return task.loss(model, asset_batch(data, idx, gen), 0, "cpu")["loss"]
 
     def fixed_loss():
         with torch.no_grad():
@@ -158,16 +162,24 @@ def test_resume_takes_the_runs_saved_config_and_refuses_another(vae_run, tmp_pat
         err = capsys.readouterr().err
         assert named in err and "Traceback" not in err
         assert (out / "checkpoint.pt").read_bytes() == before
-    assert main(["train-flow", "latent", *base[2:], "--resume"]) == 2
+    assert main(["train-flow", "latent", "--latents", str(tmp_path / "set"), "--out", str(out), "--resume"]) == 2
     assert "is a structure flow run" in capsys.readouterr().err
+    assert main(["train-flow", "latent", "--manifest", str(vae_run), "--out", str(tmp_path / "l")]) == 2  # a dataset
+    assert "encode it first with `lato encode" in capsys.readouterr().err
     assert main([*base, "--resume", "--steps", "4", "--config", "tiny", "--batch-size", "2"]) == 0
 
 
 def test_a_resumed_flow_trains_on_its_own_data():
-    doc = {"asset_ids": ["a0", "a1"], "vae_checkpoint_step": 5, "vae_config": {"x": 1}}
+    """A resume compares the data's identity (its checksums), never a list of asset ids."""
     mine = [FlowAsset("a0", shell(2.0), 10), FlowAsset("a1", shell(3.0), 20)]
-    check_resumed_data(doc, mine, {"vae_checkpoint_step": 5, "vae_config": {"x": 1}}, "M", "V", "RUN/config.json")
-    with pytest.raises(ValueError, match="--manifest M holds other assets than the run trained on"):
-        check_resumed_data(doc, mine[:1], {}, "M", "V", "RUN/config.json")
-    with pytest.raises(ValueError, match="--vae V: its checkpoint step 6 differs from the run's 5"):
-        check_resumed_data(doc, mine, {"vae_checkpoint_step": 6}, "M", "V", "RUN/config.json")
+    data = AssetData(mine, R)
+    doc = {"data": data.identity(), "vae": "V", "vae_config": {"x": 1}}
+    assert "asset_ids" not in doc["data"] and len(json.dumps(doc)) < 300
+    check_resumed_data(doc, data, {"vae": "V", "vae_config": {"x": 1}}, "RUN/config.json")
+    with pytest.raises(ValueError, match="holds other data than the run trained on"):
+        check_resumed_data(doc, AssetData(mine[:1], R), {}, "RUN/config.json")
+    moved = [FlowAsset("a0", shell(2.0) + 1, 10), mine[1]]  # the same ids, other voxels
+    with pytest.raises(ValueError, match="its checksums differ"):
+        check_resumed_data(doc, AssetData(moved, R), {}, "RUN/config.json")
+    with pytest.raises(ValueError, match="--vae W differs from the run's V"):
+        check_resumed_data(doc, data, {"vae": "W"}, "RUN/config.json")

@@ -92,6 +92,28 @@ def test_resume_is_exact(kind, vae_run, tmp_path):  # noqa: F811 (the fixture)
         load_flow_run(str(tmp_path / "a"), "latent" if kind == "structure" else "structure")
 
 
+@pytest.mark.parametrize("kind", TASKS)
+def test_resume_with_gradient_accumulation_is_exact(kind, vae_run, tmp_path):  # noqa: F811 (the fixture)
+    """accumulate = 2: two micro-batches a step (the VAE's 3 assets: the stop falls mid-epoch, between
+    the micro-batches of the next step); a stopped and resumed run ends where an uninterrupted one does."""
+    def fit(out, **kw):
+        return Trainer(make_task(kind, vae_run, steps=3, checkpoint_every=10, accumulate=2), str(tmp_path / out),
+                       show_progress=False).fit(**kw)
+
+    full = fit("a")
+    assert fit("b", stop_after=1).steps_run == 1
+    if kind == "vae":
+        assert load_checkpoint(str(tmp_path / "b" / "checkpoint.pt"))["loader"]["sample_in_epoch"] == 2
+    resumed = fit("b", resume=True)
+    assert resumed.steps_run == 2
+    _close(_state(full.model), _state(resumed.model), TOL[kind])
+    assert _log(tmp_path / "a")[1] == pytest.approx(_log(tmp_path / "b")[1], rel=TOL[kind])
+    single = Trainer(make_task(kind, vae_run, steps=3, checkpoint_every=10), str(tmp_path / "c"),
+                     show_progress=False).fit()  # the micro-batches are not the steps of a plain run
+    assert _log(tmp_path / "c")[1] != _log(tmp_path / "a")[1]
+    assert math.isfinite(single.final_loss)
+
+
 # ----------------------------------------------------------------------------- DDP
 
 STEPS = {"vae": 1, "structure": 2, "latent": 2}  # vae: with 3 assets the next global batch differs (2 ranks
@@ -112,8 +134,8 @@ class BothRanks(Task):
         sources = [self.inner.batches(DistInfo(r, self.world, 0, info.device)) for r in range(self.world)]
 
         class Each:
-            def batch(self, step):
-                return [s.batch(step) for s in sources]
+            def batch(self, step, micro=0):
+                return [s.batch(step, micro=micro) if micro else s.batch(step) for s in sources]
 
             def state_dict(self):
                 return None
@@ -124,11 +146,11 @@ class BothRanks(Task):
         return {"loss": sum(losses) / len(losses)}
 
 
-def _ddp_worker(rank, world, port, kind, shards, out):
+def _ddp_worker(rank, world, port, kind, shards, out, accumulate=1):
     dist.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank, world_size=world)
     try:
         torch.set_num_threads(1)
-        task = make_task(kind, shards, steps=STEPS[kind])
+        task = make_task(kind, shards, steps=STEPS[kind], accumulate=accumulate)
         model = Trainer(task, out, info=DistInfo(rank, world, 0, "cpu"), show_progress=False).fit().model
         gathered = [None] * world
         dist.all_gather_object(gathered, {k: v.tolist() for k, v in model.state_dict().items()})
@@ -140,14 +162,18 @@ def _ddp_worker(rank, world, port, kind, shards, out):
         dist.destroy_process_group()
 
 
-@pytest.mark.slow  # two spawned interpreters importing torch, per task
-@pytest.mark.parametrize("kind", TASKS)
-def test_ddp_two_processes_match_one(kind, vae_run, tmp_path):  # noqa: F811 (the fixture)
+def _spawn_ddp(kind, shards, out, accumulate=1):
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
+    mp.spawn(_ddp_worker, args=(2, port, kind, str(shards), str(out), accumulate), nprocs=2, join=True)
+
+
+@pytest.mark.slow  # two spawned interpreters importing torch, per task
+@pytest.mark.parametrize("kind", TASKS)
+def test_ddp_two_processes_match_one(kind, vae_run, tmp_path):  # noqa: F811 (the fixture)
     out = tmp_path / "ddp"
-    mp.spawn(_ddp_worker, args=(2, port, kind, str(vae_run), str(out)), nprocs=2, join=True)
+    _spawn_ddp(kind, vae_run, out)
     w0, w1 = json.loads((out / "weights.json").read_text())
     assert w0 == w1  # replicas in step
     ddp = {k: torch.tensor(v) for k, v in w0.items()}
@@ -161,3 +187,18 @@ def test_ddp_two_processes_match_one(kind, vae_run, tmp_path):  # noqa: F811 (th
                          show_progress=False).fit()
         assert _log(out)[1] == pytest.approx(_log(tmp_path / "batch2")[1], rel=1e-4)
         _close(ddp, _state(single.model), 1e-4)
+
+
+@pytest.mark.slow  # two spawned interpreters importing torch, per task
+@pytest.mark.parametrize("kind", TASKS)
+def test_ddp_with_gradient_accumulation_matches_one(kind, vae_run, tmp_path):  # noqa: F811 (the fixture)
+    """accumulate = 2 across 2 ranks (no_sync on the first micro-batch, all-reduce with the second):
+    the replicas stay in step and equal one process taking both ranks' micro-batches."""
+    out = tmp_path / "ddp"
+    _spawn_ddp(kind, vae_run, out, accumulate=2)
+    w0, w1 = json.loads((out / "weights.json").read_text())
+    assert w0 == w1
+    one = Trainer(BothRanks(make_task(kind, vae_run, steps=STEPS[kind], accumulate=2), 2), str(tmp_path / "one"),
+                  show_progress=False).fit()
+    assert _log(out)[1] == pytest.approx(_log(tmp_path / "one")[1], rel=1e-4)
+    _close({k: torch.tensor(v) for k, v in w0.items()}, _state(one.model), 1e-4)

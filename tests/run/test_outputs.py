@@ -77,6 +77,7 @@ def test_a_run_folder_given_as_out_and_as_input_is_refused(tmp_path, capsys):
 SIGNATURES = {  # one folder of each kind, as its command leaves it
     "dataset": {"manifest.json": "{}", "assets.parquet": ""},
     "LOD set": {"lod.jsonl": "", "manifest.jsonl": ""},
+    "latent set": {"latents.json": "{}"},
     "training run": {"config.json": "{}", "checkpoint.pt": ""},
     "reconstruction": {"metrics.jsonl": ""},
     "generated set": {"generated.jsonl": ""},
@@ -88,6 +89,7 @@ def _command(command, out, tmp_path):
     return {"normalize": ["normalize", mesh, "--quiet"],
             "shards": ["shards", mesh, "--points", "5000", "--quiet"],
             "lod": ["lod", mesh, "--quiet"],
+            "encode": ["encode", "--vae", run, "--data", m, "--quiet"],
             "train-vae": ["train-vae", "--manifest", m, "--config", "tiny", "--steps", "1", "--quiet"],
             "train-flow": ["train-flow", "structure", "--manifest", m, "--vae", "tiny", "--steps", "1", "--quiet"],
             "reconstruct": ["reconstruct", run, "--manifest", m, "--quiet"],
@@ -117,7 +119,11 @@ def test_every_kind_is_recognised_by_its_own_commands_output(tmp_path, dataset):
     from lato_model.train.flow import AUTOENCODER
     from lato_model.train.trainer import CHECKPOINT_FILE
     from lato_model.train.vae import CONFIG_FILE
+    from pipeline.format.latents import LATENTS_DIR, LATENTS_MANIFEST, PIECE_FILE
 
+    assert set(kind_of("encode").signature) == {LATENTS_MANIFEST}
+    assert kind_of("encode").owns(PIECE_FILE.format(3))
+    assert kind_of("encode").owns(f"{LATENTS_DIR}/latents-00003.parquet")
     assert set(kind_of("reconstruct").signature) == {METRICS_FILE}
     assert set(kind_of("generate").signature) == {GENERATED_FILE}
     assert set(kind_of("train-vae").signature) == {CHECKPOINT_FILE, AUTOENCODER}
