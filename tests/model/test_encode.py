@@ -108,6 +108,14 @@ def test_the_same_bytes_with_two_dask_workers_and_after_kill_9(data, latents, tm
     assert (summary["pieces_run"], summary["pieces_reused"]) == (1, N_ASSETS - 1) and _files(killed) == clean
 
 
+def test_one_process_per_device_gives_the_same_bytes(data, latents, tmp_path):
+    """--devices: a spawned process per device (two CPU "devices" here), each taking the next piece."""
+    out = tmp_path / "devices"
+    assert main(["encode", "--vae", data["vae"], "--data", data["data"], "--out", str(out), "--devices", "cpu,cpu",
+                 "--quiet"]) == 0
+    assert _files(out) == _files(latents)
+
+
 def test_a_bad_shard_fails_its_piece_alone(data, tmp_path):
     import shutil
 
