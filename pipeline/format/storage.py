@@ -57,6 +57,49 @@ _USERINFO = re.compile(r"^([a-zA-Z][\w+.-]*://)([^/@:]*):([^/@]*)@")
 _URL = re.compile(r"^[A-Za-z][A-Za-z0-9+.\-]*://")
 
 
+def _forget_inherited_connections() -> None:
+    """In a forked child: make the parent's fsspec connections inert before anything can close them.
+
+    A child inherits the parent's event loop, its epoll instance and its pooled keep-alive sockets as
+    copies that share the kernel objects. When the child drops the parent's filesystem instances
+    (fsspec clears its instance cache on a new pid) their finalizers close the pooled connections,
+    and closing a transport unregisters its socket from the epoll instance both processes share: the
+    parent's loop then never hears the reply on that connection and its next request on it waits
+    forever (HTTP/1.1 keep-alive, the default of every web server and object store). So in the
+    child the parent's loops are marked closed (their epoll registrations are never touched), the
+    sessions' finalizers are detached and their connectors dropped; the child opens its own."""
+    import sys
+    import weakref
+
+    if "fsspec" not in sys.modules:
+        return
+    for f in list(getattr(weakref.finalize, "_registry", {})):
+        info = f.peek()
+        if info is not None and getattr(info[1], "__name__", "") == "close_session":
+            f.detach()
+    from fsspec.spec import AbstractFileSystem
+
+    todo, seen = [AbstractFileSystem], set()
+    while todo:
+        cls = todo.pop()
+        todo.extend(cls.__subclasses__())
+        for inst in list((cls.__dict__.get("_cache") or {}).values()):
+            if id(inst) in seen:
+                continue
+            seen.add(id(inst))
+            loop = inst.__dict__.get("_loop")
+            if loop is not None:
+                loop._closed, loop._thread_id = True, None  # never run, never closed (its epoll is the parent's)
+            for name in ("_session", "_s3"):
+                session = inst.__dict__.get(name)
+                if session is not None and hasattr(session, "_connector"):
+                    session._connector = None
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forget_inherited_connections)
+
+
 def is_url(path) -> bool:
     """Whether ``path`` is a URL (``protocol://...``, ``file://`` included) rather than a file name:
     an input asset named so is read through fsspec."""

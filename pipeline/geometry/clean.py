@@ -56,6 +56,9 @@ def clean_and_normalize(vertices: np.ndarray, faces: np.ndarray) -> CleanMesh:
     center, scale = _bbox_center_scale(v)
     if not scale > 0:
         raise AssetError("degenerate geometry: every vertex is at the same position (zero extent)")
+    if not (np.isfinite(scale) and scale <= MAX_EXTENT):
+        raise AssetError(f"coordinates too large: an extent of {scale:.3g} (over {MAX_EXTENT:.0e}, where face areas "
+                         "overflow; a broken transform or unit?)")
 
     v, f, n_welded = _weld(v, f)
     stats["welded_vertices"] = n_welded
@@ -99,6 +102,9 @@ def _no_faces_reason(stats: dict) -> str:
     return f"no valid faces: all {stats['raw_faces']} faces were invalid (" + "; ".join(parts) + ")"
 
 
+MAX_EXTENT = 1e150  # beyond it a face's area (a product of two edge lengths) overflows float64
+
+
 def _bbox_center_scale(v: np.ndarray) -> tuple[np.ndarray, float]:
     lo, hi = v.min(axis=0).astype(np.float64), v.max(axis=0).astype(np.float64)
     return (lo + hi) / 2.0, float((hi - lo).max())
@@ -137,6 +143,8 @@ def _drop_repeated_index(f: np.ndarray) -> tuple[np.ndarray, int]:
 
 def _drop_duplicate_faces(f: np.ndarray) -> tuple[np.ndarray, int]:
     """Keep the first face of each vertex set (a flipped copy counts as a duplicate)."""
+    if len(f) == 0:
+        return f, 0
     key = np.sort(f, axis=1)
     order = np.lexsort(key.T[::-1])  # stable: the first face of a set sorts first
     s = key[order]

@@ -22,6 +22,8 @@ __all__ = ["is_url", "read_url", "url_folder", "url_inside", "url_stamp", "url_s
 
 _CHUNK = 8 << 20
 STAMP_THREADS = 32  # metadata requests in flight at once when a resume checks many URLs
+STAMP_TIMEOUT = 20.0  # seconds one metadata request may take before it is given up (and retried)
+STAMP_TRIES = 3  # metadata requests per URL at most: a time-out or a dropped connection is tried again
 # the metadata keys that change when an object's bytes change, in the order they are preferred
 _VERSION_KEYS = ("ETag", "etag", "md5Hash", "generation", "VersionId", "mtime", "LastModified", "Last-Modified",
                  "last_modified", "updated", "modified", "created")
@@ -124,13 +126,32 @@ def url_stamp(url: str, storage_options: dict | None = None) -> tuple:
     generation or modification time the store reports ('' when it reports none); (url,) when the
     store cannot say (a missing object). Equal stamps are taken to mean the same bytes, as equal
     ``(path, size, mtime)`` are for a local file."""
-    try:
-        fs, path = _filesystem(url, storage_options)
-        info = fs.info(path)
-    except Exception:  # missing, unreachable or no credentials: the read says which
-        return (url,)
+    import time
+
+    for attempt in range(STAMP_TRIES):
+        try:
+            fs, path = _filesystem(url, storage_options)
+            # an async filesystem (HTTP, S3, GCS) takes a deadline; it cancels the request when it passes
+            info = fs.info(path, timeout=STAMP_TIMEOUT) if getattr(fs, "async_impl", False) else fs.info(path)
+            break
+        except FileNotFoundError:  # missing: the read says so
+            return (url,)
+        except Exception as err:  # noqa: BLE001 - unreachable, timed out, no credentials: the read says which
+            if not _transient(err) or attempt == STAMP_TRIES - 1:
+                return (url,)
+            time.sleep(0.5 * 2 ** attempt)
     version = next((info[k] for k in _VERSION_KEYS if info.get(k) not in (None, "")), "")
     return (url, info.get("size"), str(version))
+
+
+def _transient(err: Exception) -> bool:
+    """A failure a second try may not meet: a time-out or a connection that was refused or dropped."""
+    import asyncio
+
+    names = {c.__name__ for c in type(err).__mro__}
+    return isinstance(err, (TimeoutError, ConnectionError, asyncio.TimeoutError)) or bool(
+        names & {"FSTimeoutError", "ClientConnectionError", "ServerDisconnectedError", "ClientOSError",
+                 "EndpointConnectionError", "ConnectTimeoutError", "ReadTimeoutError"})
 
 
 def url_stamps(urls: list[str], storage_options: dict | None = None) -> list[tuple]:

@@ -69,8 +69,18 @@ class LocalExecutor:
         pass
 
 
+DASHBOARD_ENV = "LATO_DASHBOARD_ADDRESS"
+
+
+def dashboard_address() -> str:
+    """Where a LocalCluster's dashboard listens: loopback on a free port, unless ``LATO_DASHBOARD_ADDRESS``
+    names another address (``:8787`` serves every interface, on purpose)."""
+    return os.environ.get(DASHBOARD_ENV) or "127.0.0.1:0"
+
+
 class DaskExecutor:
-    """Dask distributed; ``scheduler`` is an address (tcp://host:port) or None for a LocalCluster.
+    """Dask distributed; ``scheduler`` is an address (tcp://host:port) or None for a LocalCluster (its
+    scheduler and workers on loopback, its dashboard at :func:`dashboard_address`).
 
     ``worker_setup`` (a picklable module-level function) runs once in each worker's main thread
     before any task, also on workers that join or restart later (see ``_setup_plugin``).
@@ -87,7 +97,8 @@ class DaskExecutor:
             for name in _THREAD_ENV:
                 os.environ.setdefault(name, "1")
             self.cluster = LocalCluster(n_workers=n_workers or os.cpu_count() or 1, threads_per_worker=1,
-                                        processes=True, dashboard_address=":0", silence_logs=logging.ERROR)
+                                        processes=True, host="127.0.0.1", dashboard_address=dashboard_address(),
+                                        silence_logs=logging.ERROR)
             self.client = Client(self.cluster)
         if worker_setup is not None:
             self.client.register_plugin(_setup_plugin(worker_setup), name="lato-worker-setup")

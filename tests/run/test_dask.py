@@ -46,6 +46,26 @@ def test_local_cluster_output_is_identical_to_in_process(reference, tmp_path):
     assert main(["verify", str(out)]) == 0
 
 
+def test_a_local_cluster_listens_on_loopback_only(monkeypatch):
+    """Its scheduler, workers and dashboard on 127.0.0.1 (LATO_DASHBOARD_ADDRESS names another address)."""
+    from urllib.parse import urlsplit
+
+    from pipeline.run.executors import DASHBOARD_ENV, DaskExecutor, dashboard_address
+
+    monkeypatch.delenv(DASHBOARD_ENV, raising=False)
+    assert dashboard_address() == "127.0.0.1:0"
+    ex = DaskExecutor(n_workers=1)
+    try:
+        assert urlsplit(ex.dashboard).hostname == "127.0.0.1"
+        info = ex.client.scheduler_info()
+        assert urlsplit(info["address"]).hostname == "127.0.0.1"
+        assert all(urlsplit(w).hostname == "127.0.0.1" for w in info["workers"])
+    finally:
+        ex.close()
+    monkeypatch.setenv(DASHBOARD_ENV, ":8787")
+    assert dashboard_address() == ":8787"
+
+
 def _wait_for_records(out: Path, stage: str, n: int, proc, timeout=120):
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:

@@ -201,3 +201,30 @@ def test_show_errors_name_the_problem(tmp_path, capsys):
     assert "status 'failed'" in capsys.readouterr().err
     assert main(["show", str(out), "nope", "--npz", str(tmp_path / "x.npz")]) == 2
     assert "not in this dataset" in capsys.readouterr().err
+
+
+def test_a_node_scale_of_1e308_fails_its_asset_with_a_reason(tmp_path):
+    """Coordinates whose extent overflows a face's area (a glTF node scale of 1e308) are a clear
+    failure of that asset, not an internal error; the other assets of the run are ok."""
+    import base64
+
+    tri = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], "<f4").tobytes()
+    doc = {"asset": {"version": "2.0"}, "scenes": [{"nodes": [0]}],
+           "nodes": [{"mesh": 0, "scale": [1e308, 1e308, 1e308]}],
+           "meshes": [{"primitives": [{"attributes": {"POSITION": 0}}]}],
+           "accessors": [{"bufferView": 0, "componentType": 5126, "count": 3, "type": "VEC3"}],
+           "bufferViews": [{"buffer": 0, "byteLength": len(tri)}],
+           "buffers": [{"byteLength": len(tri),
+                        "uri": "data:application/octet-stream;base64," + base64.b64encode(tri).decode()}]}
+    big = tmp_path / "big.gltf"
+    big.write_text(json.dumps(doc))
+    good = write_obj(tmp_path / "tet.obj", *tetrahedron())
+    assert main(["normalize", str(big), str(good), "--out", str(tmp_path / "out"), "--quiet",
+                 "--max-failed", "1"]) == 0
+    rows = pq.read_table(tmp_path / "out" / "assets.parquet", columns=["status", "reason"]).to_pylist()
+    assert sorted(r["status"] for r in rows) == ["failed", "ok"]
+    assert next(r["reason"] for r in rows if r["status"] == "failed").startswith("coordinates too large")
+    from pipeline.errors import AssetError
+
+    with pytest.raises(AssetError, match="coordinates too large"):
+        clean_and_normalize(np.array([[0, 0, 0], [1e200, 0, 0], [0, 1e200, 0]]), np.array([[0, 1, 2]]))
