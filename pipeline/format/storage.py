@@ -49,8 +49,11 @@ TMP_MARK = ".tmp-"  # temporary names: f"{final name}{TMP_MARK}{8 hex digits}", 
 _HASH_CHUNK = 1 << 20
 # protocols whose single put of an object is atomic (seen whole or not at all)
 _ATOMIC_PUT = frozenset({"s3", "s3a", "gs", "gcs", "az", "abfs", "abfss", "adl", "memory"})
-_SECRET_KEY = re.compile(r"secret|token|passw|credential|private|signature|connection_string|(^|_)key($|_)",
-                         re.IGNORECASE)
+# option keys, HTTP headers and URL query parameters whose values are secrets (a key, a token, a
+# password, an Authorization or Cookie header, a presigned URL's signature or credential, a SAS sig)
+_SECRET_KEY = re.compile(r"secret|token|passw|credential|private|signature|connection_string|auth|cookie|"
+                         r"api[-_]?key|(^|[-_])(key|sig)($|[-_])", re.IGNORECASE)
+_QUERY_PART = re.compile(r"([?&])([^=&#]+)=([^&#]*)")
 _USERINFO = re.compile(r"^([a-zA-Z][\w+.-]*://)([^/@:]*):([^/@]*)@")
 
 
@@ -555,8 +558,15 @@ def mask_secrets(value):
 
 
 def mask_url(url: str) -> str:
-    """``url`` with the password of a ``scheme://user:password@host`` part shown as ``***``."""
-    return _USERINFO.sub(lambda m: f"{m.group(1)}{m.group(2)}:***@", url)
+    """``url`` with the password of a ``scheme://user:password@host`` part, and the value of every
+    secret query parameter (``X-Amz-Signature``, ``X-Amz-Credential``, ``X-Amz-Security-Token``, a SAS
+    ``sig``, ``token``, ``api_key``, ...) shown as ``***``."""
+    url = _USERINFO.sub(lambda m: f"{m.group(1)}{m.group(2)}:***@", url)
+    if "://" not in url or "?" not in url:
+        return url
+    head, query = url.split("?", 1)
+    return head + _QUERY_PART.sub(lambda m: f"{m.group(1)}{m.group(2)}=***" if _secret_key(m.group(2)) and m.group(3)
+                                  else m.group(0), "?" + query)
 
 
 def mask_option(text: str) -> str:

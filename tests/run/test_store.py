@@ -447,3 +447,25 @@ def test_log_segments_resume_what_was_committed_and_lose_only_the_tail(monkeypat
     again.append([LogEntry("k4", {"status": "ok"})])
     assert [e.name for e in again.store.listdir(workdir.LOG_SEGMENTS)][-1] == "000000000002.jsonl"
     assert StageDir(url, "normalize", {"a": 1}, fmt.MESHES_SCHEMA).load() == 3
+
+
+def test_credential_headers_and_signed_urls_are_masked(tmp_path, capsys):
+    """An Authorization (or Cookie, API-key) header given as a storage option, and a presigned URL's
+    signature, never reach the lock, its refusal or a printed command line."""
+    from pipeline.format.lock import LOCK_FILE, LockError, OutputLock
+    from pipeline.format.storage import mask_argv, mask_secrets, mask_url
+
+    headers = {"Authorization": f"Bearer {SECRET}", "Cookie": SECRET, "X-Api-Key": SECRET, "Accept": "text/plain"}
+    assert mask_secrets({"headers": headers})["headers"] == {"Authorization": "***", "Cookie": "***",
+                                                              "X-Api-Key": "***", "Accept": "text/plain"}
+    signed = f"https://b.s3.amazonaws.com/a.glb?X-Amz-Date=20261224&X-Amz-Signature={SECRET}&X-Amz-Credential={SECRET}"
+    assert SECRET not in mask_url(signed) and "X-Amz-Date=20261224" in mask_url(signed)
+    assert SECRET not in mask_url(f"https://acct.blob.core.windows.net/c/a.obj?sv=2024&sig={SECRET}")
+    argv = ["shards", signed, "--out", str(tmp_path / "out"), "--storage-option", f"headers={json.dumps(headers)}"]
+    shown = " ".join(mask_argv(argv))
+    assert SECRET not in shown and "Accept" in shown
+    with OutputLock.acquire(str(tmp_path / "out"), "lato " + shown):
+        assert SECRET not in (tmp_path / "out" / LOCK_FILE).read_text()
+        with pytest.raises(LockError) as refused:
+            OutputLock.acquire(str(tmp_path / "out"), "lato other")
+        assert SECRET not in str(refused.value)
