@@ -99,13 +99,37 @@ def read_url(url: str, limit: int | None, storage_options: dict | None = None, *
             data = _read_bounded(fh, limit)
     except AssetError:
         raise
-    except FileNotFoundError:
-        raise AssetError(f"{prefix}file not found: {url}") from None
+    except FileNotFoundError as err:
+        raise AssetError(f"{prefix}{_not_found(err, url)}") from None
     except Exception as err:  # each store raises its own types (botocore, aiohttp, google-auth, ImportError)
         raise AssetError(f"{prefix}cannot read {url}: {type(err).__name__}: {_short(err) or 'no detail'}") from None
     if limit is not None and len(data) > limit:
         raise AssetError(too_big(f"more than {limit} bytes"))
     return data
+
+
+def _not_found(err: FileNotFoundError, url: str) -> str:
+    """What a FileNotFoundError of a store means: fsspec's HTTP filesystem raises it for any failed
+    request (a server error, a refused connection), the cause says which; only a 404 (or no cause)
+    is a missing file."""
+    cause = err.__cause__ or err.__context__
+    status = getattr(cause, "status", None)
+    if isinstance(status, int) and status != 404:
+        message = getattr(cause, "message", "") or ""
+        return f"cannot read URL: HTTP {status}{' ' + message if message else ''}: {url}"
+    if cause is not None and not isinstance(cause, FileNotFoundError) and status is None:
+        names = {c.__name__ for c in type(cause).__mro__}
+        if names & {"ClientConnectorError", "ClientConnectionError", "ConnectionError", "ServerDisconnectedError",
+                    "ClientOSError", "TimeoutError", "FSTimeoutError"}:
+            import errno
+
+            text = _short(cause).lower()
+            code = getattr(getattr(cause, "os_error", None), "errno", None) or getattr(cause, "errno", None)
+            refused = code == errno.ECONNREFUSED or "refused" in text or "connect call failed" in text
+            what = ("connection refused" if refused else "timed out" if "timeout" in text or "timed out" in text
+                    else f"connection failed ({type(cause).__name__}: {_short(cause, 120)})")
+            return f"cannot read URL: {what}: {url}"
+    return f"file not found: {url}"
 
 
 def _read_bounded(fh, limit: int | None) -> bytes:

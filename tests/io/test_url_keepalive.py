@@ -40,6 +40,11 @@ class _KeepAlive(http.server.BaseHTTPRequestHandler):
             return
         if self.path.startswith("/slow/"):
             time.sleep(SLOW_S)
+        if self.path.startswith("/500/"):
+            self.send_response(500)
+            self.send_header("Content-Length", "0")
+            self.end_headers()
+            return
         data = self.files.get(self.path)
         if data is None:
             self.send_response(404)
@@ -113,3 +118,17 @@ def test_a_forked_child_leaves_the_parents_pooled_connections_alone(server, monk
     assert os.waitstatus_to_exitcode(status) == 0
     for path in ("/a.obj", "/c.stl"):  # the pooled connection, then another
         assert remote.url_stamp(server + path)[1] == len(_KeepAlive.files[path]), path
+
+
+def test_failure_reasons_name_what_happened(server):
+    """A server error and a refused connection are what they are, never 'file not found'."""
+    from pipeline.errors import AssetError
+    from pipeline.io import remote
+
+    with socket.socket() as s:  # a port nothing listens on
+        s.bind(("127.0.0.1", 0))
+        closed = f"http://127.0.0.1:{s.getsockname()[1]}/a.obj"
+    for url, reason in ((server + "/500/a.obj", "cannot read URL: HTTP 500"), (closed, "cannot read URL: connection "
+                        "refused"), (server + "/missing.obj", "file not found")):
+        with pytest.raises(AssetError, match=reason):
+            remote.read_url(url, 1 << 20)
