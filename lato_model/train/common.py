@@ -57,10 +57,14 @@ def check_run_dir(out_dir: str, checkpoint: str, resume: bool, what: str) -> Non
 def write_json(path: str, obj: dict) -> None:
     """Write ``obj`` to ``path`` atomically (temp file + rename), keys sorted."""
     tmp = f"{path}.tmp-{os.getpid()}"
-    with open(tmp, "w") as fh:
-        json.dump(obj, fh, indent=1, sort_keys=True)
-        fh.write("\n")
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "w") as fh:
+            json.dump(obj, fh, indent=1, sort_keys=True)
+            fh.write("\n")
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
 
 
 # ----------------------------------------------------------------------------- RNG
@@ -112,9 +116,33 @@ def save_checkpoint(path: str, *, model: torch.nn.Module, optimizer=None, schedu
                "rng": rng_state(), "loader": loader_state, "config": config, "extra": extra or {}}
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     tmp = f"{path}.tmp-{os.getpid()}"
-    torch.save(payload, tmp)
-    os.replace(tmp, path)
+    try:
+        torch.save(payload, tmp)
+        os.replace(tmp, path)
+    except (OSError, RuntimeError) as err:  # torch reports a short write as RuntimeError ("unexpected pos")
+        raise _write_error(err, tmp, path) from err
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
     return path
+
+
+def _write_error(err: Exception, tmp: str, path: str) -> Exception:
+    """The OSError of a failed write of ``path``: the error itself, or for torch's RuntimeError of a
+    short write the errno the filesystem would give (ENOSPC when it has no space left)."""
+    import errno
+    import shutil
+
+    if isinstance(err, OSError):
+        return err
+    try:
+        full = shutil.disk_usage(os.path.dirname(os.path.abspath(path))).free < (1 << 20)
+    except OSError:
+        full = False
+    if full or "unexpected pos" in str(err) or "write" in str(err).lower():
+        code = errno.ENOSPC if full else errno.EIO
+        return OSError(code, os.strerror(code), path)
+    return err
 
 
 def load_checkpoint(path: str, map_location="cpu") -> dict:

@@ -11,6 +11,7 @@ it needs when it runs, so ``lato --help`` loads neither the preprocessing stack 
 from __future__ import annotations
 
 import argparse
+import errno
 import signal
 import sys
 import threading
@@ -63,9 +64,38 @@ def main(argv: list[str] | None = None) -> int:
         msg = err.args[0] if isinstance(err, KeyError) and err.args else err
         print(f"lato {args.command}: error: {printable(str(msg))}", file=sys.stderr)
         return 2
+    except OSError as err:
+        what = storage_failure(err)
+        if what is None:
+            raise
+        print(f"lato {args.command}: error: {printable(what)}", file=sys.stderr)
+        return 2
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
+
+
+# what the filesystem refused: a full disk or quota, a permission, a read-only filesystem
+_STORAGE_ERRNOS = {errno.ENOSPC: "no space left on the device", errno.EDQUOT: "disk quota exceeded",
+                   errno.EACCES: "permission denied", errno.EPERM: "operation not permitted",
+                   errno.EROFS: "read-only filesystem"}
+
+
+def storage_failure(err: BaseException) -> str | None:
+    """The one-line message of a write the filesystem refused (``err`` an OSError, or the error a
+    library raised from one), None for any other error. The commands write every file under a
+    temporary name and rename it into place, so nothing half-written is left under a final name, and
+    the same command resumes once the cause is fixed."""
+    code = getattr(err, "errno", None)
+    if code not in _STORAGE_ERRNOS:
+        text = str(err)
+        code = next((c for c in _STORAGE_ERRNOS if f"[Errno {c}]" in text or f"errno {c}]" in text), None)
+    if code is None:
+        return None
+    where = getattr(err, "filename", None)
+    fix = "free some space" if code in (errno.ENOSPC, errno.EDQUOT) else "give a folder it may write"
+    return (f"{_STORAGE_ERRNOS[code]}{f' writing {where}' if where else ''}; nothing half-written is left under a "
+            f"final name: {fix} and run the same command again")
 
 
 def _exit_on_sigterm():
