@@ -70,7 +70,7 @@ def _forget_inherited_connections() -> None:
     parent's loop then never hears the reply on that connection and its next request on it waits
     forever (HTTP/1.1 keep-alive, the default of every web server and object store). So in the
     child the parent's loops are marked closed (their epoll registrations are never touched), the
-    sessions' finalizers are detached and their connectors dropped; the child opens its own."""
+    HTTP clients' finalizers are detached and their connectors dropped; the child opens its own."""
     import sys
     import weakref
 
@@ -93,10 +93,10 @@ def _forget_inherited_connections() -> None:
             loop = inst.__dict__.get("_loop")
             if loop is not None:
                 loop._closed, loop._thread_id = True, None  # never run, never closed (its epoll is the parent's)
-            for name in ("_session", "_s3"):
-                session = inst.__dict__.get(name)
-                if session is not None and hasattr(session, "_connector"):
-                    session._connector = None
+            for name in ("_session", "_s3"):  # fsspec's HTTP and s3fs's client attributes
+                client = inst.__dict__.get(name)
+                if client is not None and hasattr(client, "_connector"):
+                    client._connector = None
 
 
 if hasattr(os, "register_at_fork"):
