@@ -244,6 +244,11 @@ def encode_dataset(options: EncodeOptions) -> dict:
     from lato_model.configs import config_document
 
     vae_config = config_document(vae["config"], "vae", vae_run)
+    from lato_model.models.vae import TVoxelVAE
+    from lato_model.train.common import check_model_fits
+
+    check_model_fits(lambda: TVoxelVAE(vae_config), f"VAE of {os.path.join(vae_run, 'checkpoint.pt')}",
+                     options.devices[0] if options.devices else "cpu", training=False)
     manifest = load_manifest(options.data, options.storage_options)
     if not manifest.shards:
         raise ValueError(f"{manifest.location}: the dataset has no shards (a normalize-only run?); nothing to encode")

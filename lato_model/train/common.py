@@ -100,6 +100,39 @@ def _from_safe(x):
     return tuple(_from_safe(v) for v in x) if isinstance(x, list) else x
 
 
+# ----------------------------------------------------------------------------- sizes
+
+TRAINING_COPIES = 4  # weights, gradients and AdamW's two moments, float32 each
+
+
+def available_memory(device: str = "cpu") -> int:
+    """Bytes of memory free for a model on ``device`` (a CUDA device's free memory, else the host's
+    available memory)."""
+    if str(device).startswith("cuda") and torch.cuda.is_available():
+        return int(torch.cuda.mem_get_info(torch.device(device))[0])
+    import psutil
+
+    return int(psutil.virtual_memory().available)
+
+
+def check_model_fits(build, what: str, device: str = "cpu", training: bool = True) -> int:
+    """The parameter count of the model ``build()`` makes, built on the meta device (nothing
+    allocated); ValueError when its parameters (for ``training``, with their gradients and AdamW's
+    moments) need more memory than ``device`` has free: an absurd size in a config or a checkpoint's
+    config is refused before any allocation, naming it."""
+    with torch.device("meta"):
+        model = build()
+    n = sum(p.numel() for p in model.parameters())
+    need = n * 4 * (TRAINING_COPIES if training else 1)
+    free = available_memory(device)
+    if need > free:
+        raise ValueError(f"the {what} has {n:,} parameters: {need / 2 ** 30:,.1f} GiB"
+                         f"{' with gradients and optimiser state' if training else ''}, more than the "
+                         f"{free / 2 ** 30:,.1f} GiB free on {device}; check the config's sizes (width, depth, "
+                         f"channels, resolution)")
+    return n
+
+
 # ----------------------------------------------------------------------------- checkpoints
 
 

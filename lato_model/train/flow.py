@@ -34,7 +34,14 @@ from lato_model.flow.rectified import flow_matching_loss
 from lato_model.models.latent_flow import LatentFlow, LatentStats
 from lato_model.models.structure_flow import OccupancyAutoencoder, StructureFlow, occupancy_grid
 from lato_model.sparse import SparseTensor
-from lato_model.train.common import CheckpointError, DistInfo, check_run_dir, init_distributed, load_checkpoint
+from lato_model.train.common import (
+    CheckpointError,
+    DistInfo,
+    check_model_fits,
+    check_run_dir,
+    init_distributed,
+    load_checkpoint,
+)
 from lato_model.train.trainer import (
     CHECKPOINT_FILE,
     LoaderBatches,
@@ -461,6 +468,7 @@ def load_flow_run(run_dir: str, kind: str | None = None, device: str = "cpu") ->
     if kind is not None and config.task != kind:
         raise ValueError(f"{run_dir} is a {config.task} flow run, expected a {kind} flow run")
     payload = load_checkpoint(os.path.join(run_dir, CHECKPOINT), map_location=device)
+    check_model_fits(lambda: build_model(config), f"{config.task} flow of {run_dir}", str(device), training=False)
     model = build_model(config)
     ema = payload["extra"].get("ema")
     model.load_state_dict(ema if ema is not None else payload["model"])

@@ -45,6 +45,7 @@ from lato_model.train.common import (
     autocast,
     barrier,
     check_compile,
+    check_model_fits,
     check_precision,
     check_run_dir,
     compile_module,
@@ -242,6 +243,7 @@ class Trainer:
         if self.backend:
             check_compile(info.device, self.backend)
         torch.manual_seed(task.init_seed)  # the same initial weights on every rank (DDP broadcasts them too)
+        check_model_fits(task.build_model, f"{task.what} {task.config.name!r}", info.device)
         model = task.build_model().to(info.device)
         source = task.batches(info)
         resuming = resume and os.path.exists(self.checkpoint_path)

@@ -15,7 +15,7 @@ import torch
 
 from lato_model.configs import TrainConfig, config_document, load_config, resume_config
 from lato_model.models.vae import TVoxelVAE
-from lato_model.train.common import DistInfo, check_run_dir, init_distributed, load_checkpoint
+from lato_model.train.common import DistInfo, check_model_fits, check_run_dir, init_distributed, load_checkpoint
 from lato_model.train.trainer import CHECKPOINT_FILE, LoaderBatches, Task, Trainer
 
 __all__ = ["CONFIG_FILE", "CHECKPOINT_FILE", "VAETask", "run_config", "train_vae", "load_run", "make_loader",
@@ -73,7 +73,9 @@ def load_run(run_dir: str, map_location="cpu") -> tuple[TVoxelVAE, dict]:
     """The trained model of a run folder (eval mode) and its checkpoint payload."""
     path = os.path.join(run_dir, CHECKPOINT_FILE)
     payload = load_checkpoint(path, map_location)
-    model = TVoxelVAE(config_document(payload["config"], "vae", path))
+    cfg = config_document(payload["config"], "vae", path)
+    check_model_fits(lambda: TVoxelVAE(cfg), f"VAE of {path}", str(map_location), training=False)
+    model = TVoxelVAE(cfg)
     model.load_state_dict(payload["model"])
     return model.eval(), payload
 
