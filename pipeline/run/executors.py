@@ -101,10 +101,28 @@ class DaskExecutor:
                                         silence_logs=logging.ERROR)
             self.client = Client(self.cluster)
         if worker_setup is not None:
-            self.client.register_plugin(_setup_plugin(worker_setup), name="lato-worker-setup")
+            self._register(_setup_plugin(worker_setup))
         self.n_workers = max(1, len(self.client.scheduler_info().get("workers", {})))
         self.dashboard = self.client.dashboard_link
         self.window = window_per_worker
+
+    def _register(self, plugin, tries: int = 5) -> None:
+        """Register the worker-setup plugin. The scheduler keeps it and runs it on every worker that
+        joins, but its broadcast to the workers already there fails when one of them dies meanwhile
+        (a preempted worker in its first seconds): the broadcast is then tried again once the
+        scheduler has let the dead worker go; a worker that comes back gets the plugin on joining."""
+        import time
+
+        from distributed.comm.core import CommClosedError
+
+        for attempt in range(tries):
+            try:
+                self.client.register_plugin(plugin, name="lato-worker-setup")
+                return
+            except (CommClosedError, OSError) as err:  # a worker lost during the broadcast
+                if attempt == tries - 1:
+                    raise RuntimeError(f"cannot set up the Dask workers: {type(err).__name__}: {err}") from None
+                time.sleep(1.0 * (attempt + 1))
 
     def map_unordered(self, fn: Callable, items: Iterable, *args, key: Callable = str) -> Iterator[tuple[Any, Any]]:
         """Submit with a bounded window (the scheduler never holds a million futures) and yield as done.

@@ -167,3 +167,65 @@ def test_whole_shared_corpus(corpus, tmp_path):
     assert all(r["reason"] and "internal error" not in r["reason"] for r in failed), failed
     assert len(failed) <= 8 and sum(r["status"] == "ok" for r in rows) >= 45
     assert main(["verify", str(out)]) == 0
+
+
+def _live_worker_pid(client, n: int = 2, timeout: float = 120) -> int:
+    """The pid of a worker once ``n`` answer (a killed one is restarted by its nanny meanwhile)."""
+    from distributed.comm.core import CommClosedError
+
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            client.wait_for_workers(n, timeout=timeout)
+            pids = client.run(os.getpid)
+            if len(pids) >= n:
+                return next(iter(pids.values()))
+        except (CommClosedError, OSError):
+            if time.monotonic() > deadline:
+                raise
+        time.sleep(0.5)
+
+
+@pytest.mark.slow
+def test_a_worker_lost_at_any_moment_costs_only_its_tasks(reference, tmp_path):
+    """`dask scheduler` + two `dask worker`s; in each run one worker is SIGKILLed at another moment
+    from the first second on (the worker-setup plugin's registration, the first submissions, mid-run,
+    the end): every run ends 0 with the files of the in-process run (the nanny restarts the worker)."""
+    import distributed
+
+    bin_dir = Path(sys.executable).parent
+    sched_file = tmp_path / "scheduler.json"
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    procs = [_start([bin_dir / "dask", "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
+                     "--scheduler-file", str(sched_file)], env=env)]
+    try:
+        deadline = time.monotonic() + 60
+        while not sched_file.exists() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        address = json.loads(sched_file.read_text())["address"]
+        for _ in range(2):
+            procs.append(_start([bin_dir / "dask", "worker", address, "--nthreads", "1", "--no-dashboard",
+                                 "--memory-limit", "4GiB"], env=env))
+        client = distributed.Client(address, timeout=60)
+        def clients() -> int:
+            return client.run_on_scheduler(lambda dask_scheduler: len(dask_scheduler.clients))
+
+        # "connect": the moment the driver's client joins (its worker-setup plugin is being sent to the
+        # workers); then moments in seconds after its start
+        for delay in ("connect", 0.5, 1.0, 2.0, 3.0, 6.0):
+            victim = _live_worker_pid(client)
+            out = tmp_path / f"run-{delay}"
+            before = clients()
+            run = _start(LATO + _args(out, "--scheduler", address), cwd=REPO, env=env)
+            if delay == "connect":
+                deadline = time.monotonic() + 60
+                while clients() <= before and time.monotonic() < deadline:
+                    time.sleep(0.01)
+            else:
+                time.sleep(delay)
+            os.kill(victim, signal.SIGKILL)
+            assert run.wait(timeout=300) == 0, f"killed at {delay}"
+            assert _data_files(out) == reference, f"killed at {delay}"
+        client.close()
+    finally:
+        kill_process_groups(procs)
