@@ -64,8 +64,9 @@ def main(argv: list[str] | None = None) -> int:
         msg = err.args[0] if isinstance(err, KeyError) and err.args else err
         print(f"lato {args.command}: error: {printable(str(msg))}", file=sys.stderr)
         return 2
-    except OSError as err:
-        what = storage_failure(err)
+    except Exception as err:  # noqa: BLE001 - a filesystem or a store that refused: one line; anything else raises
+        what = storage_failure(err) if isinstance(err, OSError) else None
+        what = what or store_failure(err)
         if what is None:
             raise
         print(f"lato {args.command}: error: {printable(what)}", file=sys.stderr)
@@ -96,6 +97,26 @@ def storage_failure(err: BaseException) -> str | None:
     fix = "free some space" if code in (errno.ENOSPC, errno.EDQUOT) else "give a folder it may write"
     return (f"{_STORAGE_ERRNOS[code]}{f' writing {where}' if where else ''}; nothing half-written is left under a "
             f"final name: {fix} and run the same command again")
+
+
+# the packages whose errors mean a store (or the network to it) failed, not our code
+_STORE_PACKAGES = ("botocore", "aiobotocore", "s3fs", "aiohttp", "gcsfs", "google", "adlfs", "azure", "fsspec")
+
+
+def store_failure(err: BaseException) -> str | None:
+    """The one-line message of an object store that cannot be reached or refused a request (an
+    endpoint that does not answer within its deadline, credentials refused, a bucket that is not
+    there), None for any other error."""
+    chain, e = [], err
+    while e is not None and len(chain) < 5:
+        chain.append(e)
+        e = e.__cause__ or e.__context__
+    found = next((e for e in chain if type(e).__module__.split(".")[0] in _STORE_PACKAGES), None)
+    if found is None:
+        return None
+    detail = " ".join(str(found).split())[:240] or "no detail"
+    return (f"the store failed: {type(found).__name__}: {detail}; nothing half-written is left under a final name: "
+            "run the same command again once the store answers (a run resumes)")
 
 
 def _exit_on_sigterm():

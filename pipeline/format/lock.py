@@ -190,8 +190,12 @@ class OutputLock:
             try:
                 if _read_lock(self.store) == self.content:
                     self.store.remove(LOCK_FILE)
-            except OSError:
+            except FileNotFoundError:
                 pass
+            except Exception as err:  # noqa: BLE001 - a store gone away raises its own types (botocore, aiohttp)
+                print(f"lato: the lock {self.store.join(LOCK_FILE)} could not be removed ({type(err).__name__}: "
+                      f"{' '.join(str(err).split())[:160]}); it is left: the next run from this host takes it "
+                      "over, or delete it once no run uses the folder", file=sys.stderr)
             return
         try:
             with open(self.path, "rb") as fh:

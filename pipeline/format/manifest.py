@@ -125,7 +125,9 @@ def _read_text(location: str, storage_options: dict | None) -> str:
     if is_remote(location):
         import fsspec
 
-        with fsspec.open(location, "rt", **(storage_options or {})) as fh:
+        from pipeline.format.storage import fs_options
+
+        with fsspec.open(location, "rt", **fs_options(location, storage_options)) as fh:
             return fh.read()
     path = location.removeprefix("file://")
     if not stat.S_ISREG(os.stat(path).st_mode):  # a FIFO would block the open

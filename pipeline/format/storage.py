@@ -60,6 +60,33 @@ _USERINFO = re.compile(r"^([a-zA-Z][\w+.-]*://)([^/@:]*):([^/@]*)@")
 _URL = re.compile(r"^[A-Za-z][A-Za-z0-9+.\-]*://")
 
 
+# how long a store may take to answer: S3 (s3fs / botocore) connects within 5 s and reads within 30,
+# botocore tries each request twice ("standard" retries, with backoff) and s3fs its calls twice
+# (S3_CALL_TRIES), so an endpoint that does not answer fails in about 20 s rather than botocore's and
+# s3fs's default minutes; `--storage-option config_kwargs={...}` replaces botocore's part
+S3_DEFAULTS = {"config_kwargs": {"connect_timeout": 5, "read_timeout": 30,
+                                 "retries": {"max_attempts": 2, "mode": "standard"}}}
+S3_CALL_TRIES = 2
+
+
+def bounded(fs):
+    """``fs`` with s3fs's own retries of a failed call bounded (:data:`S3_CALL_TRIES`)."""
+    if type(fs).__module__.startswith("s3fs") and getattr(fs, "retries", 0) > S3_CALL_TRIES:
+        fs.retries = S3_CALL_TRIES
+    return fs
+
+
+def fs_options(url: str, storage_options: dict | None) -> dict:
+    """The fsspec options for ``url``: the ones given, and for S3 the deadlines and bounded retries of
+    :data:`S3_DEFAULTS` where the given ones do not set them."""
+    options = dict(storage_options or {})
+    if str(url).split("://", 1)[0].lower() in ("s3", "s3a"):
+        for key, value in S3_DEFAULTS.items():
+            if key not in options:
+                options[key] = value
+    return options
+
+
 def _forget_inherited_connections() -> None:
     """In a forked child: make the parent's fsspec connections inert before anything can close them.
 
@@ -346,7 +373,8 @@ class FsspecStore(Store):
         if _fs is None:
             import fsspec
 
-            _fs, _root = fsspec.core.url_to_fs(url, **self.storage_options)
+            _fs, _root = fsspec.core.url_to_fs(url, **fs_options(url, self.storage_options))
+            bounded(_fs)
         self.fs = _fs
         self.root = _root.rstrip("/") or _root
         self.url = mask_url(url).rstrip("/")

@@ -70,7 +70,10 @@ def url_inside(base: str, name: str, root: str) -> str | None:
 def _filesystem(url: str, storage_options: dict | None):
     from fsspec.core import url_to_fs
 
-    return url_to_fs(url, **(storage_options or {}))
+    from pipeline.format.storage import bounded, fs_options
+
+    fs, path = url_to_fs(url, **fs_options(url, storage_options))
+    return bounded(fs), path
 
 
 def _short(err: Exception, limit: int = 200) -> str:
