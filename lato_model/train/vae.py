@@ -31,14 +31,16 @@ def to_device(batch: dict, device) -> dict:
 
 def make_loader(manifest: str, config: TrainConfig, *, seed: int = 0, shuffle: bool = True,
                 batch_size: int | None = None, num_workers: int = 0, rank: int | None = None,
-                world_size: int | None = None, drop_last: bool = True, verify: bool = True):
+                world_size: int | None = None, drop_last: bool = True, verify: bool = True,
+                storage_options: dict | None = None):
     """A ``MeshDataLoader`` at a VAE config's loader options (grid, points per asset, candidate pairs);
-    ``batch_size`` per rank (default the config's)."""
+    ``batch_size`` per rank (default the config's); ``storage_options`` for a manifest on a store."""
     from pipeline.loader import MeshDataLoader, StreamingMeshDataset
 
     bs = config.optimisation.batch_size if batch_size is None else batch_size
     ds = StreamingMeshDataset(manifest, seed=seed, shuffle=shuffle, rank=rank, world_size=world_size,
-                              drop_last=drop_last, batch_size=bs, verify=verify, **config.loader_options())
+                              drop_last=drop_last, batch_size=bs, verify=verify, storage_options=storage_options,
+                              **config.loader_options())
     return MeshDataLoader(ds, batch_size=bs, num_workers=num_workers)
 
 
@@ -48,17 +50,19 @@ class VAETask(Task):
 
     what = "VAE"
 
-    def __init__(self, config: TrainConfig, manifest: str, *, num_workers: int = 0):
+    def __init__(self, config: TrainConfig, manifest: str, *, num_workers: int = 0,
+                 storage_options: dict | None = None):
         if config.task != "vae":
             raise ValueError(f"the VAE trains from a vae config, got a {config.task} config")
         self.config, self.manifest, self.num_workers = config, manifest, num_workers
+        self.storage_options = storage_options
 
     def build_model(self) -> TVoxelVAE:
         return TVoxelVAE(self.config)
 
     def batches(self, info: DistInfo) -> LoaderBatches:
         loader = make_loader(self.manifest, self.config, seed=self.optimisation.seed, num_workers=self.num_workers,
-                             rank=info.rank, world_size=info.world_size)
+                             rank=info.rank, world_size=info.world_size, storage_options=self.storage_options)
         return LoaderBatches(loader, self.manifest, info.rank, info.world_size)
 
     def loss(self, net, batch: dict, step: int, device: str) -> dict:
@@ -99,7 +103,8 @@ def train_vae(manifest: str, cfg: TrainConfig | str | None, out_dir: str, *, ste
               batch_size: int | None = None, accumulate: int | None = None, lr: float | None = None,
               resume: bool = False, seed: int | None = None, num_workers: int = 0, device: str | None = None,
               show_progress: bool = True, dist_info: DistInfo | None = None, stop_after: int | None = None,
-              init: str | None = None, precision: str = "fp32", compile: bool | str = False) -> TVoxelVAE:
+              init: str | None = None, precision: str = "fp32", compile: bool | str = False,
+              storage_options: dict | None = None) -> TVoxelVAE:
     """Train (or, with ``resume``, continue) a VAE in ``out_dir`` for ``steps`` optimiser steps in
     total (default: the config's). ``cfg``: a VAE config, a config name or None (see
     :func:`run_config`: a resumed run takes its own saved config, and refuses a ``cfg``, ``batch_size``,
@@ -114,6 +119,6 @@ def train_vae(manifest: str, cfg: TrainConfig | str | None, out_dir: str, *, ste
     cfg = run_config(out_dir, cfg, resume=resume, init=init, steps=steps, batch_size=batch_size,
                      accumulate=accumulate, lr=lr, seed=seed)
     info = dist_info or init_distributed(device=device)
-    task = VAETask(cfg, manifest, num_workers=num_workers)
+    task = VAETask(cfg, manifest, num_workers=num_workers, storage_options=storage_options)
     trainer = Trainer(task, out_dir, info=info, show_progress=show_progress, precision=precision, compile=compile)
     return trainer.fit(resume=resume, stop_after=stop_after, init_from=init).model

@@ -34,7 +34,7 @@ def cmd_train_vae(args) -> int:
     model = train_vae(args.manifest, args.config, args.out, steps=args.steps, batch_size=args.batch_size,
                       accumulate=args.accumulate, lr=args.lr, resume=args.resume, seed=seed,
                       num_workers=args.num_workers, device=args.device, show_progress=not args.quiet, init=args.init,
-                      precision=args.precision, compile=args.compile)
+                      precision=args.precision, compile=args.compile, storage_options=storage_options(args))
     print(f"trained {model.config.name} VAE ({sum(p.numel() for p in model.parameters()):,} parameters); "
           f"run in {args.out}")
     return 0
@@ -207,6 +207,7 @@ def add_commands(sub) -> None:
                    help="torch device (default: cuda:LOCAL_RANK when available, else cpu)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     add_trainer_options(p)
+    add_storage_options(p)
     p.set_defaults(func=cmd_train_vae)
 
     p = sub.add_parser(

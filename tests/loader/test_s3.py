@@ -68,3 +68,18 @@ def test_s3_corrupted_object_is_named(s3_endpoint, run_dir):
                               shuffle=False, **FAST)
     with pytest.raises(ShardError, match=f"s3://{BUCKET}/{key}: sha256 differs"):
         list(ds)
+
+
+def test_train_vae_reads_a_manifest_on_s3(s3_endpoint, run_dir, tmp_path):
+    """`lato train-vae --manifest s3://...` takes the storage options, as `lato encode` and
+    `lato train-flow` do."""
+    import json
+
+    from pipeline.cli import main
+
+    _upload(s3_endpoint, run_dir, "train")
+    opts = tmp_path / "s3.json"
+    opts.write_text(json.dumps(_options(s3_endpoint)))
+    assert main(["train-vae", "--manifest", f"s3://{BUCKET}/train", "--config", "tiny", "--steps", "2", "--out",
+                 str(tmp_path / "vae"), "--quiet", "--storage-options", str(opts)]) == 0
+    assert (tmp_path / "vae" / "checkpoint.pt").exists()
