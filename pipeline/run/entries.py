@@ -229,7 +229,10 @@ class Entries:
     @property
     def n_keys(self) -> int:
         keys = self.column("keys")
-        return pc.count_distinct(keys).as_py() if len(keys) else 0
+        if not len(keys):
+            return 0
+        forgotten = pc.any(pc.equal(keys, pa.scalar(b"", pa.binary()))).as_py()  # forget_pieces' blank keys
+        return pc.count_distinct(keys).as_py() - (1 if forgotten else 0)
 
     def column(self, name: str):
         """Column ``name`` over every entry: ``keys`` and the summary fields as Arrow arrays; ``status``,
@@ -277,6 +280,29 @@ class Entries:
         del latest_first
         found = found.astype(np.int64)
         return np.where(found >= 0, n - 1 - found, -1)
+
+    def forget_pieces(self, missing: set[str]) -> int:
+        """Forget every key whose last line names one of the pieces ``missing`` (a committed piece that
+        is gone): none of its lines is found any more, so its work is done again (a later run's lines
+        for it, naming a new piece, are found as usual; an older line naming a gone piece, superseded
+        by a later one, changes nothing). Returns how many keys were forgotten."""
+        ids = [i for i, name in enumerate(self._pieces) if name is not None and name in missing]
+        if not ids or not self.n_entries:
+            return 0
+        keys = self.column("keys")
+        lost = np.isin(self.column("piece"), np.asarray(ids, np.int32))
+        candidates = pc.unique(keys.filter(pa.array(lost)))
+        latest = self.lookup(candidates)
+        lost_keys = candidates.filter(pa.array(lost[latest]))
+        if not len(lost_keys):
+            return 0
+        forgotten = pc.is_in(keys, value_set=lost_keys)
+        # an empty key is no key: every real key has at least one byte (an input's work key)
+        self._done["keys"] = [pc.if_else(forgotten, pa.scalar(b"", pa.binary()), keys)]
+        self._added["keys"] = []
+        self._cache["keys"] = self._done["keys"][0]
+        self._latest = None
+        return len(lost_keys)
 
     def drop(self, *names: str) -> None:
         """Forget the columns ``names`` (``keys`` or summary fields) once the driver no longer needs

@@ -224,6 +224,7 @@ class StageDir:
             self.log_path = self._segments.mirror
         self._entries = None
         self._fh = None
+        self.lost_keys = 0  # keys whose committed piece was gone when the log was loaded (their work is redone)
 
     # ---- driver side
 
@@ -246,6 +247,10 @@ class StageDir:
         torn_at = self._entries.read_log(self.log_path) if os.path.exists(self.log_path) else None
         if torn_at is not None:
             os.truncate(self.log_path, torn_at)
+        named = {p for p in self._entries.pieces if p is not None}
+        if named:  # a committed piece that is gone (deleted, lost by the store): its assets are done again
+            present = {f"{PIECES_DIR}/{e.name}" for e in self.store.listdir(PIECES_DIR) if e.kind == "file"}
+            self.lost_keys = self._entries.forget_pieces(named - present)
         return self._entries.n_keys
 
     def load_empty(self) -> None:

@@ -4,6 +4,7 @@ on a resume without loading a mesh)."""
 
 import json
 import math
+import os
 
 import numpy as np
 import pyarrow as pa
@@ -49,6 +50,8 @@ def test_the_index_finds_each_keys_last_line_and_keys_that_are_not_utf8(tmp_path
     stage.append([LogEntry("k1", {"status": "ok", "n": 1}, "pieces/p.parquet", 0, source=("a", 1, 2)),
                   LogEntry(odd, {"status": "failed", "n": 2})])
     stage.append([LogEntry("k1", {"status": "ok", "n": 3}, "pieces/q.parquet", 5)])
+    for piece in ("p", "q"):  # the pieces the entries name are there (a gone one would forget its keys)
+        open(os.path.join(stage.root, "pieces", f"{piece}.parquet"), "wb").close()
     again = StageDir(str(tmp_path), "normalize", {"x": 1}, fmt.MESHES_SCHEMA, summary=pa.schema([("n", pa.int64())]))
     assert again.load() == 2
     at = again.entries.lookup(pa.array([b"k1", odd.encode("utf-8", "surrogatepass"), b"nope"]))

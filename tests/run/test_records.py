@@ -2,6 +2,7 @@
 same rows a column dict did, and the work log's entries keep their on-disk format."""
 
 import dataclasses
+import os
 import typing
 
 import pyarrow as pa
@@ -70,6 +71,8 @@ def test_a_key_that_is_no_column_is_refused():
 def test_log_entries_keep_the_on_disk_format_and_read_back(tmp_path):
     stage = StageDir(str(tmp_path), "normalize", {"x": 1}, fmt.MESHES_SCHEMA)
     stage.load()
+    for piece in ("p", "q", "r"):  # the pieces the entries name are there (a gone one would forget its keys)
+        open(os.path.join(stage.root, "pieces", f"{piece}.parquet"), "wb").close()
     stage.append([LogEntry("file:a", {"status": "ok", "asset_id": "x"}, "pieces/p.parquet", 3),
                   LogEntry("uid:b", {"status": "failed", "reason": "r"})])
     assert open(stage.log_path, "rb").read() == (

@@ -6,6 +6,7 @@ store without redoing committed assets; `lato verify`, `report`, `filters`, `att
 `oracle`, the loader and DuckDB read the store copy; the lock is an exclusive create; no secret is shown or kept.
 """
 
+import fnmatch
 import io
 import json
 import os
@@ -430,6 +431,7 @@ def test_log_segments_resume_what_was_committed_and_lose_only_the_tail(monkeypat
     monkeypatch.setattr(workdir, "SEGMENT_SECONDS", 3600.0)  # no segment is due while entries come
     stage = StageDir(url, "normalize", {"a": 1}, fmt.MESHES_SCHEMA)
     assert stage.load() == 0
+    stage.store.write_bytes("pieces/q.parquet", b"")  # the piece k1's last line names is there (p is gone)
     stage.append([LogEntry("k1", {"status": "ok", "n": 1}, "pieces/p.parquet", 0, ("p", 1, 2))])
     stage.append([LogEntry("k2", {"status": "failed", "reason": "x"})])
     assert stage.record("k1")["n"] == 1  # the driver reads its own appends back at once
@@ -469,3 +471,31 @@ def test_credential_headers_and_signed_urls_are_masked(tmp_path, capsys):
         with pytest.raises(LockError) as refused:
             OutputLock.acquire(str(tmp_path / "out"), "lato other")
         assert SECRET not in str(refused.value)
+
+
+@pytest.mark.parametrize("where", ["local", "s3"])
+def test_a_committed_piece_that_is_gone_is_done_again(endpoint, local_run, tmp_path, where):
+    """A resume whose committed pieces (of either stage) and packed files were deleted redoes only
+    their assets and gives the clean run's files, on a folder and on the store alike."""
+    out = tmp_path / "out" if where == "local" else f"s3://{BUCKET}/lost"
+    options = _cli_options(endpoint) if where == "s3" else []
+    assert main(_shards_args(out, *options)) == 0
+    client = _client(endpoint)
+
+    def delete(rel):
+        if where == "local":
+            (out / rel).unlink()
+        else:
+            client.delete_object(Bucket=BUCKET, Key=f"lost/{rel}")
+
+    for pattern in ("_work/normalize-*/pieces/*.parquet", "_work/sample-*/pieces/*.parquet"):
+        found = [k for k in (_local_files(out) if where == "local" else _keys(endpoint, "lost"))
+                 if fnmatch.fnmatch(k, pattern)]
+        delete(sorted(found)[0])
+    for k in list(_local_files(out) if where == "local" else _keys(endpoint, "lost")):
+        if k.startswith(("shards/", "meshes/")):
+            delete(k)
+    assert main(_shards_args(out, *options)) == 0
+    files = _local_files(out) if where == "local" else _keys(endpoint, "lost")
+    assert _data(files) == _data(_local_files(local_run))
+    assert main(["verify", str(out), *options]) == 0
