@@ -112,11 +112,26 @@ def store_failure(err: BaseException) -> str | None:
         chain.append(e)
         e = e.__cause__ or e.__context__
     found = next((e for e in chain if type(e).__module__.split(".")[0] in _STORE_PACKAGES), None)
+    if found is None and isinstance(err, (TypeError, ValueError)) and _raised_in_store(err):
+        # an option the store's library does not take, or takes as another type (a misspelt key)
+        return (f"a storage option is not one the store takes: {type(err).__name__}: "
+                f"{' '.join(str(err).split())[:240]}; check --storage-option / --storage-options (fsspec's "
+                "options of the URL's filesystem)")
     if found is None:
         return None
     detail = " ".join(str(found).split())[:240] or "no detail"
     return (f"the store failed: {type(found).__name__}: {detail}; nothing half-written is left under a final name: "
             "run the same command again once the store answers (a run resumes)")
+
+
+def _raised_in_store(err: BaseException) -> bool:
+    """Whether the innermost frame of ``err``'s traceback is in a store's library."""
+    tb = err.__traceback__
+    module = None
+    while tb is not None:
+        module = tb.tb_frame.f_globals.get("__name__", "")
+        tb = tb.tb_next
+    return bool(module) and module.split(".")[0] in _STORE_PACKAGES
 
 
 def _exit_on_sigterm():

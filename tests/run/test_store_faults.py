@@ -43,3 +43,11 @@ def test_an_unreachable_store_fails_in_one_line_within_a_bound(unreachable, tmp_
     assert res.returncode == 2 and "Traceback" not in err and len(err.splitlines()) == 1, err[-2000:]
     assert "the store failed" in err or "cannot read" in err, err
     assert seconds < BOUND_S, f"{seconds:.0f} s"
+
+
+def test_a_misspelt_storage_option_is_refused_in_one_line(unreachable, tmp_path):
+    res = subprocess.run([*LATO, "verify", "s3://bucket/run", *unreachable, "--storage-option", "anonn=true"],
+                         capture_output=True, text=True, timeout=120)
+    err = res.stderr.strip()
+    assert res.returncode == 2 and "Traceback" not in err and len(err.splitlines()) == 1, err[-2000:]
+    assert "a storage option is not one the store takes" in err and "anonn" in err, err
