@@ -76,11 +76,43 @@ def bounded(fs):
     return fs
 
 
+# the options of S3 (s3fs / botocore): never handed to another protocol's filesystem, so a manifest
+# that mixes s3:// and https:// assets reads both with one set of options
+_S3_ONLY = frozenset({"key", "secret", "token", "anon", "profile", "endpoint_url", "config_kwargs", "use_ssl",
+                      "s3_additional_kwargs", "requester_pays", "version_aware", "session", "default_fill_cache",
+                      "default_cache_type", "cache_regions", "fixed_upload_size", "default_block_size"})
+_S3_CLIENT_KEYS = frozenset({"endpoint_url", "region_name", "aws_access_key_id", "aws_secret_access_key",
+                             "aws_session_token", "verify", "config", "api_version", "use_ssl"})
+_PROTOCOLS = frozenset({"s3", "s3a", "gs", "gcs", "az", "abfs", "abfss", "adl", "http", "https", "memory", "file",
+                        "sftp", "ftp", "hdfs", "webhdfs"})
+
+
+def _protocol(url: str) -> str:
+    return str(url).split("://", 1)[0].lower() if "://" in str(url) else "file"
+
+
 def fs_options(url: str, storage_options: dict | None) -> dict:
-    """The fsspec options for ``url``: the ones given, and for S3 the deadlines and bounded retries of
-    :data:`S3_DEFAULTS` where the given ones do not set them."""
-    options = dict(storage_options or {})
-    if str(url).split("://", 1)[0].lower() in ("s3", "s3a"):
+    """The fsspec options for ``url``: the ones given for its protocol, and for S3 the deadlines and
+    bounded retries of :data:`S3_DEFAULTS` where the given ones do not set them.
+
+    Options may be given per protocol (``{"s3": {...}, "https": {"headers": {...}}}``: the URL's
+    protocol takes its own), or flat; flat options go to every URL, except that S3's own options
+    (credentials, ``client_kwargs`` naming an endpoint or region, ``config_kwargs``, ...) never reach
+    an HTTP(S) URL, whose filesystem does not take them."""
+    given = dict(storage_options or {})
+    protocol = _protocol(url)
+    per = {k: v for k, v in given.items() if k in _PROTOCOLS and isinstance(v, dict)}
+    flat = {k: v for k, v in given.items() if k not in per}
+    options = dict(per.get(protocol) or per.get({"https": "http", "http": "https", "s3a": "s3"}.get(protocol, ""))
+                   or flat)
+    if protocol in ("http", "https") and not per.get(protocol):
+        options = {k: v for k, v in options.items() if k not in _S3_ONLY}
+        client = options.get("client_kwargs")
+        if isinstance(client, dict) and set(client) & _S3_CLIENT_KEYS:
+            options["client_kwargs"] = {k: v for k, v in client.items() if k not in _S3_CLIENT_KEYS}
+            if not options["client_kwargs"]:
+                del options["client_kwargs"]
+    if protocol in ("s3", "s3a"):
         for key, value in S3_DEFAULTS.items():
             if key not in options:
                 options[key] = value

@@ -426,3 +426,20 @@ def test_lod_resumes_url_inputs_without_reading_them_again(store, tmp_path, monk
     client.upload_file(str(SAMPLE_CORPUS / "obj/trimesh_negative_indices.obj"), BUCKET, "lod/a.stl")  # changed
     lod.run_lod([manifest], str(tmp_path / "out"), config, LocalExecutor(), progress=False)
     assert len(ran) == 2
+
+
+def test_a_manifest_mixing_s3_and_http_reads_both_with_one_set_of_options(store, http_root, tmp_path):
+    """S3's options (credentials, its endpoint in client_kwargs) reach the s3:// assets only: the
+    http:// assets of the same manifest are read too; options given per protocol go to theirs."""
+    from pipeline.format.storage import fs_options
+
+    options, _ = store
+    rows = [(f"s3://{BUCKET}/assets/nested.glb", ""), (f"{http_root}/a/b%20c/scene.gltf", "")]
+    manifest = _manifest(tmp_path / "mixed.jsonl", rows, lambda k: k)
+    out = tmp_path / "mixed"
+    _run(manifest, out, options)
+    assert [r["status"] for r in _rows(out)] == ["ok", "ok"], _rows(out)
+    per = {"s3": options, "https": {"headers": {"X-Test": "1"}}}
+    assert fs_options("https://h/a.glb", per) == {"headers": {"X-Test": "1"}}
+    assert fs_options(f"s3://{BUCKET}/a.glb", per)["key"] == options["key"]
+    assert "key" not in fs_options("https://h/a.glb", options)
