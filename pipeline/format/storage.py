@@ -79,7 +79,7 @@ def bounded(fs):
 # the options of S3 (s3fs / botocore): never handed to another protocol's filesystem, so a manifest
 # that mixes s3:// and https:// assets reads both with one set of options
 _S3_ONLY = frozenset({"key", "secret", "token", "anon", "profile", "endpoint_url", "config_kwargs", "use_ssl",
-                      "s3_additional_kwargs", "requester_pays", "version_aware", "session", "default_fill_cache",
+                      "s3_additional_kwargs", "requester_pays", "version_aware", "default_fill_cache",
                       "default_cache_type", "cache_regions", "fixed_upload_size", "default_block_size"})
 _S3_CLIENT_KEYS = frozenset({"endpoint_url", "region_name", "aws_access_key_id", "aws_secret_access_key",
                              "aws_session_token", "verify", "config", "api_version", "use_ssl"})
