@@ -77,7 +77,7 @@ def _vae(run: str, sha256: str, device: str):
     if key not in _PROCESS:
         from lato_model.train.vae import load_run
 
-        for old in [k for k in _PROCESS if isinstance(k, tuple)]:
+        for old in [k for k in _PROCESS if isinstance(k, tuple) and k[0] != "manifest"]:
             del _PROCESS[old]
         _PROCESS[key] = load_run(run, map_location=device)[0].to(device)
     return _PROCESS[key]
@@ -96,7 +96,10 @@ def encode_piece(job: dict) -> dict:
     device = _PROCESS.get("device") or job["device"]
     t0 = time.perf_counter()
     vae = _vae(job["vae_run"], job["vae_sha256"], device)
-    manifest = load_manifest(job["data"], job["storage_options"])
+    key = ("manifest", job["data"])  # one read per process, not one per piece
+    if key not in _PROCESS:
+        _PROCESS[key] = load_manifest(job["data"], job["storage_options"])
+    manifest = _PROCESS[key]
     entry = FileEntry.from_dict(job["entry"], manifest.location)
     sub = dataclasses.replace(manifest, shards=(entry,))
     ds = StreamingMeshDataset(sub, seed=0, shuffle=False, rank=0, world_size=1, drop_last=False, batch_size=1,

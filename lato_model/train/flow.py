@@ -326,13 +326,11 @@ class FlowTask(Task):
         self.data = as_flow_data(data, base_resolution)
         self.config, self.base_resolution, self.info = config, self.data.base_resolution, info or {}
         self.what = f"{config.task} flow"
-        self._rank = 0
 
     def build_model(self) -> torch.nn.Module:
         return build_model(self.config)
 
     def batches(self, info: DistInfo):
-        self._rank = info.rank
         return self.data.source(self.optimisation.batch_size, self.optimisation.seed, info.rank, info.world_size)
 
     def run_files(self) -> dict:

@@ -69,11 +69,16 @@ S3_DEFAULTS = {"config_kwargs": {"connect_timeout": 5, "read_timeout": 30,
 S3_CALL_TRIES = 2
 
 
-def bounded(fs):
-    """``fs`` with s3fs's own retries of a failed call bounded (:data:`S3_CALL_TRIES`)."""
+def url_fs(url: str, storage_options: dict | None):
+    """``(filesystem, path)`` of ``url`` with :func:`fs_options` applied, and s3fs's own retries of
+    a failed call bounded (:data:`S3_CALL_TRIES`): the one way every reader and writer here opens a
+    URL's filesystem."""
+    from fsspec.core import url_to_fs
+
+    fs, path = url_to_fs(url, **fs_options(url, storage_options))
     if type(fs).__module__.startswith("s3fs") and getattr(fs, "retries", 0) > S3_CALL_TRIES:
         fs.retries = S3_CALL_TRIES
-    return fs
+    return fs, path
 
 
 # the options of S3 (s3fs / botocore): never handed to another protocol's filesystem, so a manifest
@@ -403,10 +408,7 @@ class FsspecStore(Store):
     def __init__(self, url: str, storage_options: dict | None = None, *, _fs=None, _root: str | None = None):
         self.storage_options = dict(storage_options or {})
         if _fs is None:
-            import fsspec
-
-            _fs, _root = fsspec.core.url_to_fs(url, **fs_options(url, self.storage_options))
-            bounded(_fs)
+            _fs, _root = url_fs(url, self.storage_options)
         self.fs = _fs
         self.root = _root.rstrip("/") or _root
         self.url = mask_url(url).rstrip("/")

@@ -68,12 +68,9 @@ def url_inside(base: str, name: str, root: str) -> str | None:
 
 
 def _filesystem(url: str, storage_options: dict | None):
-    from fsspec.core import url_to_fs
+    from pipeline.format.storage import url_fs
 
-    from pipeline.format.storage import bounded, fs_options
-
-    fs, path = url_to_fs(url, **fs_options(url, storage_options))
-    return bounded(fs), path
+    return url_fs(url, storage_options)
 
 
 def _short(err: Exception, limit: int = 200) -> str:

@@ -62,12 +62,9 @@ class ShardReader:
 
     def _filesystem(self):
         if self._fs is None or getattr(self, "_fs_pid", None) != os.getpid():
-            from fsspec.core import url_to_fs
+            from pipeline.format.storage import url_fs
 
-            from pipeline.format.storage import bounded, fs_options
-
-            self._fs, _ = url_to_fs(self.manifest.root, **fs_options(self.manifest.root, self.storage_options))
-            bounded(self._fs)
+            self._fs, _ = url_fs(self.manifest.root, self.storage_options)
             self._fs_pid = os.getpid()
         return self._fs
 

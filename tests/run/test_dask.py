@@ -96,24 +96,32 @@ def _start(cmd, **kw):
     return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True, **kw)
 
 
+def _start_cluster(tmp_path, env, procs: list, workers: int = 2) -> str:
+    """`dask scheduler` and ``workers`` `dask worker` processes on loopback (appended to ``procs``, for
+    the caller to kill); the scheduler's address."""
+    bin_dir = Path(sys.executable).parent
+    sched_file = tmp_path / "scheduler.json"
+    procs.append(_start([bin_dir / "dask", "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
+                         "--scheduler-file", str(sched_file)], env=env))
+    deadline = time.monotonic() + 60
+    while not sched_file.exists() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    address = json.loads(sched_file.read_text())["address"]
+    for _ in range(workers):
+        procs.append(_start([bin_dir / "dask", "worker", address, "--nthreads", "1", "--no-dashboard",
+                             "--memory-limit", "4GiB"], env=env))
+    return address
+
+
 @pytest.mark.slow
 def test_real_cluster_survives_a_killed_worker_and_a_hanging_asset(tmp_path):
     """`dask scheduler` + two `dask worker` processes on loopback; one worker is SIGKILLed mid-run."""
     import distributed
 
-    bin_dir = Path(sys.executable).parent
-    sched_file = tmp_path / "scheduler.json"
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    procs = [_start([bin_dir / "dask", "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
-                     "--scheduler-file", str(sched_file)], env=env)]
+    procs = []
     try:
-        deadline = time.monotonic() + 60
-        while not sched_file.exists() and time.monotonic() < deadline:
-            time.sleep(0.1)
-        address = json.loads(sched_file.read_text())["address"]
-        for _ in range(2):
-            procs.append(_start([bin_dir / "dask", "worker", address, "--nthreads", "1", "--no-dashboard",
-                                 "--memory-limit", "4GiB"], env=env))
+        address = _start_cluster(tmp_path, env, procs)
         client = distributed.Client(address, timeout=60)
         client.wait_for_workers(2, timeout=60)
 
@@ -193,19 +201,10 @@ def test_a_worker_lost_at_any_moment_costs_only_its_tasks(reference, tmp_path):
     the end): every run ends 0 with the files of the in-process run (the nanny restarts the worker)."""
     import distributed
 
-    bin_dir = Path(sys.executable).parent
-    sched_file = tmp_path / "scheduler.json"
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    procs = [_start([bin_dir / "dask", "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
-                     "--scheduler-file", str(sched_file)], env=env)]
+    procs = []
     try:
-        deadline = time.monotonic() + 60
-        while not sched_file.exists() and time.monotonic() < deadline:
-            time.sleep(0.1)
-        address = json.loads(sched_file.read_text())["address"]
-        for _ in range(2):
-            procs.append(_start([bin_dir / "dask", "worker", address, "--nthreads", "1", "--no-dashboard",
-                                 "--memory-limit", "4GiB"], env=env))
+        address = _start_cluster(tmp_path, env, procs)
         client = distributed.Client(address, timeout=60)
         def clients() -> int:
             return client.run_on_scheduler(lambda dask_scheduler: len(dask_scheduler.clients))
