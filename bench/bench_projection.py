@@ -16,8 +16,8 @@ Left out: the Parquet writes of pieces and packed files and the piece reads (orc
 per asset in ``bench_shards.py --breakdown``, added to the projection), and the driver's work
 (duplicates, near-duplicates, ``assets.parquet``, the manifest).
 
-Time is taken as CPU seconds: this process's ``time.process_time`` plus the children's
-``getrusage(RUSAGE_CHILDREN)`` (the guard forks a child per stage), so other jobs on a shared machine
+Time is taken as CPU seconds: this process's ``time.process_time`` plus what the guard's children
+spent on the assets (``guard.children_cpu_seconds``), so other jobs on a shared machine
 do not inflate it; the wall seconds and the load average are printed beside it. Per asset the median
 of ``--repeat`` runs. Assets that fail or are filtered are listed, not fitted. ``--max-faces`` skips
 the sample stage (and the repeats) of an asset whose raw face count is above it.
@@ -45,7 +45,6 @@ for _var in ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MK
     os.environ[_var] = "1"  # a shards worker runs one thread (LocalCluster threads_per_worker=1)
 
 import argparse  # noqa: E402
-import resource  # noqa: E402
 import statistics  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
@@ -62,16 +61,15 @@ from pipeline.eval.fidelity import sample_row_and_figures  # noqa: E402
 from pipeline.format import schema as fmt  # noqa: E402
 from pipeline.format.codec import SampleConfig, row_stats, warm_up  # noqa: E402
 from pipeline.io.inputs import expand_inputs  # noqa: E402
-from pipeline.run.guard import run_guarded  # noqa: E402
+from pipeline.run.guard import children_cpu_seconds, run_guarded  # noqa: E402
 from pipeline.run.normalize import NormalizeConfig, normalize_asset, preload  # noqa: E402
 
 SHARED = Path(os.environ.get("LATO_SHARED_CORPUS", ROOT.parent / "shared" / "corpus"))
 
 
 def cpu_seconds() -> float:
-    """CPU seconds of this process and of its waited-for children (the guard's forks) so far."""
-    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
-    return time.process_time() + kids.ru_utime + kids.ru_stime
+    """CPU seconds of this process and of the guard's children on its assets so far."""
+    return time.process_time() + children_cpu_seconds()
 
 
 def one_pass(ref, ncfg: NormalizeConfig, scfg: SampleConfig, max_faces: int | None) -> dict:

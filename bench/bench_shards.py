@@ -25,6 +25,7 @@ sys.path.insert(0, REPO)
 
 from pipeline.format.codec import SampleConfig  # noqa: E402
 from pipeline.run.executors import DaskExecutor  # noqa: E402
+from pipeline.run.guard import children_cpu_seconds  # noqa: E402
 from pipeline.run.normalize import NormalizeConfig, preload  # noqa: E402
 from pipeline.run.runner import RunConfig, run  # noqa: E402
 
@@ -50,7 +51,7 @@ def runs(workers: int, config: RunConfig, repeats: int) -> list[dict]:
 
 def breakdown(config: RunConfig) -> None:
     """Where one in-process run's time goes, in CPU seconds (independent of a shared machine's load):
-    the driver/worker process (orchestration: piece and shard I/O, forks, hashing, bookkeeping)
+    the driver/worker process (orchestration: piece and shard I/O, guard messages, hashing, bookkeeping)
     against the guarded children (the per-asset compute), and the top orchestration costs."""
     import cProfile
     import pstats
@@ -61,14 +62,15 @@ def breakdown(config: RunConfig) -> None:
     run([MANIFEST], warm, config, progress=False)
     shutil.rmtree(warm)
     folder = tempfile.mkdtemp(prefix="lato-bench-")
-    before = [resource.getrusage(w) for w in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)]
+    before = resource.getrusage(resource.RUSAGE_SELF), children_cpu_seconds()
     profile = cProfile.Profile()
     profile.enable()
     summary = run([MANIFEST], folder, config, progress=False)
     profile.disable()
-    after = [resource.getrusage(w) for w in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)]
+    after = resource.getrusage(resource.RUSAGE_SELF), children_cpu_seconds()
     shutil.rmtree(folder)
-    own, children = ((a.ru_utime + a.ru_stime) - (b.ru_utime + b.ru_stime) for a, b in zip(after, before))
+    own = (after[0].ru_utime + after[0].ru_stime) - (before[0].ru_utime + before[0].ru_stime)
+    children = after[1] - before[1]
     n = sum(summary.counts.values())
     print(f"in-process run of {n} assets: orchestration CPU {own:.2f} s ({own / n:.3f} s/asset), "
           f"guarded compute CPU {children:.2f} s ({children / n:.3f} s/asset); load average {os.getloadavg()[0]:.2f}")

@@ -92,3 +92,14 @@ def kill_process_groups(procs) -> None:
             os.killpg(p.pid, signal.SIGKILL)
         except ProcessLookupError:
             pass
+
+
+@pytest.fixture(autouse=True)
+def _fresh_guard_children():
+    """Each test's guarded calls run in children forked from the process as the test left it (its
+    monkeypatches, its environment), not in long-lived children forked for an earlier test."""
+    from pipeline.run.guard import retire_children
+
+    retire_children()
+    yield
+    retire_children()

@@ -20,7 +20,7 @@ from pipeline.errors import AssetError
 from pipeline.io import formats
 from pipeline.io.formats import AssetSource, blender
 from pipeline.io.load import load_asset
-from pipeline.run.guard import GuardLimits, run_guarded
+from pipeline.run.guard import GuardLimits, retire_children, run_guarded
 from scenes import assert_same_scene, scene_path
 
 BIG = 1 << 30
@@ -229,9 +229,13 @@ def _orphan_workers() -> list[int]:
     return found
 
 
-def test_guarded_asset_gets_its_own_blender_which_dies_with_it(needs_blender, monkeypatch):
-    assert run_guarded(_read_faces, scene_path("scene.blend"), limits=GuardLimits(timeout_s=120)) == 44
+def test_a_guarded_childs_blender_dies_with_it(needs_blender, monkeypatch):
+    """The guarded child keeps its Blender worker for the assets after (no start-up each); an asset
+    over the time limit kills the child, and its Blender with it."""
+    for _ in range(2):
+        assert run_guarded(_read_faces, scene_path("scene.blend"), limits=GuardLimits(timeout_s=120)) == 44
     monkeypatch.setenv(blender.FAULT_ENV, "hang")
+    retire_children()  # children forked from now on see the fault switched on
     with pytest.raises(AssetError, match="timed out after 4 s"):
         run_guarded(_read_faces, scene_path("scene.blend"), limits=GuardLimits(timeout_s=4))
     deadline = time.monotonic() + 10

@@ -289,15 +289,16 @@ def test_a_dead_worker_fails_its_input_only(tmp_path):
     assert len(rows) == 3 and not any("chair" in r["path"] for r in rows)
 
 
-def test_a_variant_over_the_time_limit_fails_alone(tmp_path, monkeypatch):
+def _stuck(vertices, faces, target):
     import time
 
+    time.sleep(60)
+
+
+def test_a_variant_over_the_time_limit_fails_alone(tmp_path, monkeypatch):
     import pipeline.run.lod
 
-    def stuck(vertices, faces, target):
-        time.sleep(60)
-
-    monkeypatch.setattr(pipeline.run.lod, "decimate", stuck)  # the guarded child runs this copy
+    monkeypatch.setattr(pipeline.run.lod, "decimate", _stuck)  # the guarded child runs this copy
     out = tmp_path / "lod"
     assert main(["lod", str(CHAIR), "--out", str(out), "--ratios", "0.5,2", "--timeout", "2", "--quiet"]) == 0
     double, half = (r for r in _lod_records(out) if r["asset_id"] != r["variant_of"])  # largest first

@@ -42,10 +42,11 @@ its stdout, arrays as .npy files in its private folder) and is reused for the ne
 process; one that crashes, or does not finish an asset within ``LATO_BLENDER_TIMEOUT_S`` (300 s), is
 killed and the next asset starts a new one. A worker dies with the process that started it
 (``PR_SET_PDEATHSIG``) and may add no more address space than the process that started it has left
-under its RLIMIT_AS. So under the per-asset guard (a forked child per asset, killed at the time
-limit, its memory limited, ``pipeline.run.guard``) each asset gets its own Blender (about 1 s of
-start-up), bound by the asset's time and memory limits; a process that reads assets itself (no
-guard) keeps its workers.
+under its RLIMIT_AS. So under the per-asset guard (``pipeline.run.guard``: a long-lived child that
+is killed when an asset passes its time limit, its memory limited per asset) the guarded child keeps
+its Blender for the assets after (about 1 s of start-up once), and a child killed at an asset's
+time limit takes its Blender with it; a process that reads assets itself (no guard) keeps its
+workers too.
 """
 
 from __future__ import annotations
