@@ -121,6 +121,10 @@ def fs_options(url: str, storage_options: dict | None) -> dict:
         for key, value in S3_DEFAULTS.items():
             if key not in options:
                 options[key] = value
+    if protocol in ("http", "https") and "get_client" not in options:
+        from pipeline.format.redirects import http_client
+
+        options["get_client"] = http_client  # redirects of a confined read stay in its folder
     return options
 
 

@@ -227,7 +227,7 @@ class UrlResolver(ContainedResolver):
     def _read(self, url: str, name: str, what: str) -> bytes:
         budget = self._shared.budget
         data = remote.read_url(url, budget, self.storage_options, prefix=f"{what} URI {name!r}: ",
-                               too_big=lambda size: self._too_big(name, what, size))
+                               too_big=lambda size: self._too_big(name, what, size), within=self.root)
         if budget is not None:
             self._shared.budget = budget - len(data)
         return data

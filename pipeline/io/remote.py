@@ -16,6 +16,7 @@ from typing import Callable
 from urllib.parse import quote, unquote, urlsplit
 
 from pipeline.errors import AssetError
+from pipeline.format import redirects
 from pipeline.format.storage import is_url  # the one URL rule (re-exported: inputs name it from here)
 
 __all__ = ["is_url", "read_url", "url_folder", "url_inside", "url_stamp", "url_stamps"]
@@ -79,26 +80,30 @@ def _short(err: Exception, limit: int = 200) -> str:
 
 
 def read_url(url: str, limit: int | None, storage_options: dict | None = None, *, prefix: str = "",
-             too_big: Callable[[str], str] | None = None) -> bytes:
+             too_big: Callable[[str], str] | None = None, within: str | None = None) -> bytes:
     """The bytes of the object at ``url``, at most ``limit`` of them (None: no limit).
 
     Raises AssetError, its reason ``prefix`` + what went wrong: the object is missing (naming the
     URL), unreadable (the store's error), not a file; or ``too_big(size)`` (default: the
     ``--max-bytes`` reason of an asset file) when it is over ``limit``, before any byte is read when
-    the store reports its size."""
+    the store reports its size. With ``within`` (a folder URL), an HTTP(S) redirect is followed only
+    inside that folder (``pipeline.format.redirects``)."""
     too_big = too_big or (lambda size: f"file is {size}, over the size guard of {limit} bytes (--max-bytes)")
     try:
         fs, path = _filesystem(url, storage_options)
-        info = fs.info(path)
-        kind, size = info.get("type", "file"), info.get("size")
-        if kind != "file":
-            raise AssetError(f"{prefix}{url} is not a file (a {kind}); refused (never read)")
-        if limit is not None and size is not None and size > limit:
-            raise AssetError(too_big(f"{size} bytes"))
-        with fs.open(path, "rb") as fh:
-            data = _read_bounded(fh, limit)
+        with redirects.confined(url, within):
+            info = fs.info(path)
+            kind, size = info.get("type", "file"), info.get("size")
+            if kind != "file":
+                raise AssetError(f"{prefix}{url} is not a file (a {kind}); refused (never read)")
+            if limit is not None and size is not None and size > limit:
+                raise AssetError(too_big(f"{size} bytes"))
+            with fs.open(path, "rb") as fh:
+                data = _read_bounded(fh, limit)
     except AssetError:
         raise
+    except redirects.RedirectRefused as err:
+        raise AssetError(f"{prefix}{err}") from None
     except FileNotFoundError as err:
         raise AssetError(f"{prefix}{_not_found(err, url)}") from None
     except Exception as err:  # each store raises its own types (botocore, aiohttp, google-auth, ImportError)
@@ -113,6 +118,8 @@ def _not_found(err: FileNotFoundError, url: str) -> str:
     request (a server error, a refused connection), the cause says which; only a 404 (or no cause)
     is a missing file."""
     cause = err.__cause__ or err.__context__
+    if isinstance(cause, redirects.RedirectRefused):
+        return str(cause)
     status = getattr(cause, "status", None)
     if isinstance(status, int) and status != 404:
         message = getattr(cause, "message", "") or ""

@@ -440,6 +440,8 @@ def test_a_manifest_mixing_s3_and_http_reads_both_with_one_set_of_options(store,
     _run(manifest, out, options)
     assert [r["status"] for r in _rows(out)] == ["ok", "ok"], _rows(out)
     per = {"s3": options, "https": {"headers": {"X-Test": "1"}}}
-    assert fs_options("https://h/a.glb", per) == {"headers": {"X-Test": "1"}}
+    from pipeline.format.redirects import http_client
+
+    assert fs_options("https://h/a.glb", per) == {"headers": {"X-Test": "1"}, "get_client": http_client}
     assert fs_options(f"s3://{BUCKET}/a.glb", per)["key"] == options["key"]
     assert "key" not in fs_options("https://h/a.glb", options)

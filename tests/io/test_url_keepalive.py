@@ -1,6 +1,6 @@
 """Assets by URL from a server that keeps its connections alive (HTTP/1.1, as every real web server and
 object store front end does), with a slow path and one that resets its connections: `lato shards`
-with the per-asset guard (a forked child per asset) ends within a bound, every good asset ok, and a
+with the per-asset guard ends within a bound, every good asset ok, and a
 resume ends as fast. (A child that inherits the driver's pooled connections must never close them:
 they share the parent's epoll instance, and the parent would wait forever for its next reply.)"""
 
@@ -21,11 +21,21 @@ from conftest import SAMPLE_CORPUS
 FILES = {"/a.obj": "obj/trimesh_negative_indices.obj", "/b.obj": "obj/manifold_openscad-nonmanifold-crash.obj",
          "/c.stl": "stl/trimesh_soup.stl", "/slow/d.off": "off/trimesh_1002_tray_bottom.off"}
 SLOW_S = 2.0
+TRI = struct.pack("<9f", 0, 0, 0, 1, 0, 0, 0, 1, 0)
+BUFFERS_MOVED = {  # a glTF at /g/NAME.gltf whose buffer NAME.bin is redirected (302) to ...
+    "inside": "/g/sub/real.bin",  # a file of its folder: followed
+    "relative": "sub/real.bin",  # the same, as a relative Location
+    "up": "/secret.bin",  # out of its folder on the same host
+    "away": "{other}/g/sub/real.bin",  # another host
+    "hop": "/g/hop2.bin",  # a second hop inside, which then leaves
+    "hop2": "/secret.bin",
+}
 
 
 class _KeepAlive(http.server.BaseHTTPRequestHandler):
     protocol_version = "HTTP/1.1"  # connections stay open between requests
     files: dict = {}
+    moved: dict = {}  # path -> where a 302 sends it ("{other}" is this server under another host name)
 
     def do_HEAD(self):
         self._reply(head=True)
@@ -37,6 +47,13 @@ class _KeepAlive(http.server.BaseHTTPRequestHandler):
         if self.path.startswith("/reset/"):  # the connection dropped with a TCP reset, no reply
             self.connection.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
             self.close_connection = True
+            return
+        if self.path in self.moved:
+            port = self.server.server_address[1]
+            self.send_response(302)
+            self.send_header("Location", self.moved[self.path].format(other=f"http://localhost:{port}"))
+            self.send_header("Content-Length", "0")
+            self.end_headers()
             return
         if self.path.startswith("/slow/"):
             time.sleep(SLOW_S)
@@ -66,11 +83,23 @@ class _KeepAlive(http.server.BaseHTTPRequestHandler):
 def server():
     pytest.importorskip("aiohttp")
     _KeepAlive.files = {k: (SAMPLE_CORPUS / v).read_bytes() for k, v in FILES.items()}
+    _KeepAlive.files.update({f"/g/{name}.gltf": _gltf(f"{name}.bin") for name in BUFFERS_MOVED})
+    _KeepAlive.files.update({"/g/sub/real.bin": TRI, "/secret.bin": TRI})
+    _KeepAlive.moved = {f"/g/{name}.bin": to for name, to in BUFFERS_MOVED.items()}
+    _KeepAlive.moved["/moved.obj"] = "{other}/a.obj"  # the asset's own URL: the manifest named it
     srv = http.server.ThreadingHTTPServer(("127.0.0.1", 0), _KeepAlive)
     srv.daemon_threads = True
     threading.Thread(target=srv.serve_forever, daemon=True).start()
     yield f"http://127.0.0.1:{srv.server_address[1]}"
     srv.shutdown()
+
+
+def _gltf(uri: str) -> bytes:
+    doc = {"asset": {"version": "2.0"}, "scenes": [{"nodes": [0]}], "nodes": [{"mesh": 0}],
+           "meshes": [{"primitives": [{"attributes": {"POSITION": 0}}]}],
+           "accessors": [{"bufferView": 0, "componentType": 5126, "count": 3, "type": "VEC3"}],
+           "bufferViews": [{"buffer": 0, "byteLength": len(TRI)}], "buffers": [{"byteLength": len(TRI), "uri": uri}]}
+    return json.dumps(doc).encode()
 
 
 def _shards(manifest, out, *extra):
@@ -132,3 +161,21 @@ def test_failure_reasons_name_what_happened(server):
                         "refused"), (server + "/missing.obj", "file not found")):
         with pytest.raises(AssetError, match=reason):
             remote.read_url(url, 1 << 20)
+
+
+def test_redirects_of_an_assets_files_stay_in_its_folder(server):
+    """The confinement holds where a request ends: a glTF buffer redirected inside its folder loads,
+    one sent out of it (to another host, up the tree, or on a later hop) is refused naming where."""
+    from pipeline.errors import AssetError
+    from pipeline.io.load import load_asset
+
+    for name in ("inside", "relative"):
+        assert len(load_asset(f"{server}/g/{name}.gltf", max_bytes=1 << 20).faces) == 1, name
+    port = server.rsplit(":", 1)[1]
+    for name, target in (("up", f"{server}/secret.bin"), ("away", f"http://localhost:{port}/g/sub/real.bin"),
+                         ("hop", f"{server}/secret.bin")):
+        with pytest.raises(AssetError, match=f"glTF buffer 0 URI '{name}.bin': redirected from .* to {target}, outside "
+                           f"{server}/g; refused"):
+            load_asset(f"{server}/g/{name}.gltf", max_bytes=1 << 20)
+    # the asset's own URL is the manifest's to name: a store or CDN that redirects it is followed
+    assert len(load_asset(f"{server}/moved.obj", max_bytes=1 << 20).faces) > 0
