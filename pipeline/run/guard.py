@@ -59,8 +59,8 @@ _PIPE_BYTES = 1 << 20  # F_SETPIPE_SZ: fewer wake-ups for a multi-MiB answer (Li
 _F_SETPIPE_SZ = getattr(fcntl, "F_SETPIPE_SZ", 1031)
 _WAIT_SLICE_S = 0.25
 _LARGE_BYTES = 64 << 10  # bytes objects and arrays from this size cross through the shared region
-_REGION_KEEP_BYTES = 256 << 20
-_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # glibc's mallopt parameters  # a child whose shared region grew past this is retired (its memory back)
+_REGION_KEEP_BYTES = 256 << 20  # a child whose shared region grew past this is retired (its memory back)
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # glibc's mallopt parameters
 _IDLE_CHECK_S = 5.0  # an idle child checks this often that its parent is still there
 
 
