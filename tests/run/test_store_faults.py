@@ -51,3 +51,55 @@ def test_a_misspelt_storage_option_is_refused_in_one_line(unreachable, tmp_path)
     err = res.stderr.strip()
     assert res.returncode == 2 and "Traceback" not in err and len(err.splitlines()) == 1, err[-2000:]
     assert "a storage option is not one the store takes" in err and "anonn" in err, err
+
+
+@pytest.mark.slow
+def test_a_store_that_goes_away_for_20_s_mid_run_ends_cleanly_and_the_rerun_matches(s3_endpoint, tmp_path):
+    """The store is cut (connections dropped, new ones refused) once the run has committed work, and
+    restored 20 s later: the run either rides it out or ends with exit 2 and one line (the lock released
+    or reported as left); run again, it ends ok with the files of an uninterrupted run."""
+    import hashlib
+
+    from s3_fixtures import CuttableProxy, make_bucket, s3_client, s3_options
+
+    host, port = s3_endpoint.removeprefix("http://").split(":")
+    proxy = CuttableProxy((host, int(port)))
+    client = s3_client(s3_endpoint)
+    make_bucket(client, "cut")
+    options = tmp_path / "s3.json"
+    options.write_text(json.dumps(s3_options(proxy.url)))
+    manifest = str(SAMPLE_CORPUS.parent / "sample_corpus.jsonl")
+    command = [*LATO, "shards", manifest, "--out", "s3://cut/run", "--workers", "0", "--points", "65536",
+               "--quiet", "--max-failed", "3", "--storage-options", str(options)]
+    proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None:  # until the first piece is committed
+        listed = client.list_objects_v2(Bucket="cut", Prefix="run/_work/").get("Contents", [])
+        if any("/pieces/" in o["Key"] for o in listed):
+            break
+        time.sleep(0.05)
+    proxy.cut()
+    time.sleep(20)
+    proxy.restore()
+    out, err = proc.communicate(timeout=300)
+    assert "Traceback" not in err, err[-3000:]
+    assert proc.returncode in (0, 2), (proc.returncode, err[-2000:])
+    if proc.returncode == 2:  # the failure in one line; the lock, when it could not be removed, in another
+        lines = err.strip().splitlines()
+        assert "the store failed" in lines[-1] and len(lines) <= 2, err[-2000:]
+        assert len(lines) == 1 or ("the lock" in lines[0] and "it is left" in lines[0]), err[-2000:]
+    rerun = subprocess.run(command, capture_output=True, text=True, timeout=300)
+    assert rerun.returncode == 0, rerun.stderr[-2000:]
+    clean = tmp_path / "clean"
+    res = subprocess.run([*command[:6], str(clean), *command[7:-2]], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+
+    def digest(key):
+        return hashlib.sha256(client.get_object(Bucket="cut", Key=key)["Body"].read()).hexdigest()
+
+    shards = sorted(o["Key"] for o in client.list_objects_v2(Bucket="cut", Prefix="run/shards/")["Contents"])
+    local = sorted((clean / "shards").iterdir())
+    assert [k.rsplit("/", 1)[1] for k in shards] == [p.name for p in local]
+    assert [digest(k) for k in shards] == [hashlib.sha256(p.read_bytes()).hexdigest() for p in local]
+    listed = client.list_objects_v2(Bucket="cut", Prefix="run/").get("Contents", [])
+    assert not any(o["Key"].endswith(".lato-lock") for o in listed)
