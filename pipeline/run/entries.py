@@ -17,18 +17,27 @@ import hashlib
 import io
 import json
 from functools import lru_cache
+from typing import NamedTuple
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.json as pj
 
-__all__ = ["Entries", "source_hash", "location_hashes", "records_table", "release_memory"]
+__all__ = ["Entries", "Location", "source_hash", "location_hashes", "records_table", "release_memory"]
 
 CHUNK_BYTES = 8 << 20  # the log is read this much at a time
 FOLD_ENTRIES = 16384  # entries added (Python values) are moved into the arrays this many at a time
 _DTYPES = {"status": np.int16, "piece": np.int32, "row": np.int32, "offset": np.int64, "source": np.uint64}
 _JSON_BLOCK = 8 << 20
+
+
+class Location(NamedTuple):
+    """Where a committed asset's row is: the piece (relative to the stage folder) and its row group
+    there; both None for an asset without a row (a failed one)."""
+
+    piece: str | None
+    row: int | None
 
 
 def release_memory() -> None:
@@ -335,9 +344,7 @@ class Entries:
     def status_of(self, entry: int) -> str:
         return self._statuses[int(self._value("status", entry))]
 
-    def location_of(self, entry: int):
-        from pipeline.run.workdir import Location
-
+    def location_of(self, entry: int) -> Location:
         row = int(self._value("row", entry))
         return Location(self._pieces[int(self._value("piece", entry))], None if row < 0 else row)
 

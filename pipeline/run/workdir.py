@@ -52,6 +52,7 @@ from pipeline.format import schema as fmt
 from pipeline.format.ids import name_hash
 from pipeline.format.storage import Store, open_output
 from pipeline.io import archive
+from pipeline.run.entries import Entries, Location, records_table
 
 LOG_FILE = "log.jsonl"
 LOG_SEGMENTS = "log"  # on a store: LOG_SEGMENTS/<12 digits>.jsonl
@@ -65,14 +66,6 @@ CONTENT_LIBRARIES = ("numpy", "numba", "pyarrow", "trimesh", "DracoPy", "pymeshl
 _STAGE_CODE = ("pipeline/geometry/*.py", "pipeline/format/codec.py", "pipeline/format/schema.py", "pipeline/io/*.py",
                "pipeline/io/formats/*.py", "pipeline/run/normalize.py", "pipeline/run/topology.py",
                "pipeline/errors.py")
-
-
-class Location(NamedTuple):
-    """Where a committed asset's row is: the piece (relative to the stage folder) and its row group
-    there; both None for an asset without a row (a failed one)."""
-
-    piece: str | None
-    row: int | None
 
 
 class LogEntry(NamedTuple):
@@ -237,8 +230,6 @@ class StageDir:
         whatever the record holds; ``record`` reads the full line back on demand. The last line for a
         key wins; a torn last line is ignored and cut off, so the next append starts a line of its own.
         """
-        from pipeline.run.entries import Entries
-
         if self._segments is not None:
             self.close()
             with open(self.log_path, "wb") as fh:
@@ -255,12 +246,10 @@ class StageDir:
 
     def load_empty(self) -> None:
         """Start an empty index without reading the log (a writer of entries that never reads them back)."""
-        from pipeline.run.entries import Entries
-
         self._entries = Entries(self.summary)
 
     @property
-    def entries(self):
+    def entries(self) -> Entries:
         """The columnar index of the committed entries (``load`` first)."""
         return self._entries
 
@@ -308,8 +297,6 @@ class StageDir:
     def records_at(self, entries, schema: pa.Schema) -> pa.Table:
         """The records of ``entries`` (numbers, -1: none, an all-null row) as a table of ``schema``'s
         fields (keys the record lacks are null; a record key outside ``schema`` raises ValueError)."""
-        from pipeline.run.entries import records_table
-
         return records_table(self._record_blobs(entries), schema)
 
     def _record_blobs(self, entries) -> list[bytes]:
