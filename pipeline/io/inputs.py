@@ -18,14 +18,14 @@ import os
 from dataclasses import dataclass
 from typing import Iterator
 
-from pipeline.format.ids import derive_asset_id
+from pipeline.format.ids import derive_asset_id, uid_problem
+from pipeline.io import objaverse
 from pipeline.io.archive import is_member_path
 from pipeline.io.load import MESH_EXTENSIONS
 from pipeline.io.remote import is_url
 
 MANIFEST_EXTENSIONS = (".jsonl", ".csv", ".parquet")
 MANIFEST_COLUMNS = ("path", "uid", "license", "source", "name")
-MAX_UID_CHARS = 1024
 
 
 @dataclass(frozen=True)
@@ -52,21 +52,6 @@ class InputError(Exception):
     """An input argument (not an asset) is unusable: the whole command stops before any work."""
 
 
-def uid_problem(uid: str) -> str:
-    """What makes ``uid`` unusable as an asset's uid, or '' when it is usable: any text of at most
-    ``MAX_UID_CHARS`` characters that UTF-8 can encode ('' included: no uid). Control characters, ``..``,
-    ``/`` and ``\\`` are fine: no file is ever named by a uid (``pipeline.format.ids.asset_file_name``),
-    and every output escapes it where it is shown. The one uid rule of manifests and of the Objaverse
-    readers (``pipeline.io.objaverse``); each refuses its input naming the file."""
-    try:
-        uid.encode("utf-8")
-    except UnicodeEncodeError:
-        return f"uid {uid[:60]!r}{'...' if len(uid) > 60 else ''} is not valid Unicode (a lone surrogate)"
-    if len(uid) > MAX_UID_CHARS:
-        return f"uid {uid[:60]!r}... is longer than {MAX_UID_CHARS} characters"
-    return ""
-
-
 def expand_inputs(inputs: list[str], input_format: str | None = None) -> list[AssetRef]:
     """Assets named by ``inputs``, in order: manifests row by row, folders sorted by path.
 
@@ -78,8 +63,6 @@ def expand_inputs(inputs: list[str], input_format: str | None = None) -> list[As
 def iter_inputs(inputs: list[str], input_format: str | None = None) -> Iterator[AssetRef]:
     """``expand_inputs`` one asset at a time (a manifest is read as it is consumed; its errors are
     raised when reached)."""
-    from pipeline.io import objaverse
-
     index = 0
     for item in inputs:
         layout = input_format or objaverse.detect(item)

@@ -17,7 +17,7 @@ Each asset becomes a row for ``pipeline.io.inputs``: ``uid`` (Objaverse uid, or 
 XL ``source:fileIdentifier``) and ``path``. A row whose file is absent gets ``error`` =
 'file not found: PATH'; a path that resolves (symlinks followed) outside the root, or outside the
 XL Parquet's folder, gets 'path outside ...: PATH (resolves to REAL)' (that asset fails; the run
-goes on). A uid must pass the manifests' uid rule (``pipeline.io.inputs.uid_problem``), else the
+goes on). A uid must pass the manifests' uid rule (``pipeline.format.ids.uid_problem``), else the
 input is refused naming the file. A compressed metadata file may decompress to at most
 ``MAX_METADATA_BYTES``.
 """
@@ -31,8 +31,8 @@ import os
 import re
 import zlib
 
+from pipeline.format.ids import uid_problem
 from pipeline.io.archive import split_member
-from pipeline.io.inputs import uid_problem
 
 __all__ = ["INPUT_FORMATS", "MAX_METADATA_BYTES", "ObjaverseError", "detect", "read_objaverse", "read_objaverse_xl",
            "read"]
