@@ -4,11 +4,12 @@ A config is a :class:`TrainConfig`: the task it trains (``vae``, ``structure``, 
 and sections, each a dataclass validated when it is built:
 
 - ``model``: the architecture (for the VAE also its loss and inference settings): :class:`VAEConfig`,
-  ``StructureFlowConfig`` or ``LatentFlowConfig`` (``lato_model.models``);
-- ``flow`` (the flows): the flow-matching knobs, ``lato_model.flow.rectified.FlowConfig``;
+  :class:`StructureFlowConfig` or :class:`LatentFlowConfig` (the models of ``lato_model.models`` are
+  built from them);
+- ``flow`` (the flows): the flow-matching knobs, :class:`FlowConfig` (``lato_model.flow.rectified``);
 - ``optimisation`` (every task): :class:`OptimisationConfig`;
 - ``data`` (the VAE): :class:`DataConfig`, how the loader samples each asset;
-- ``autoencoder`` (the structure flow, optional): ``OccupancyAEConfig``, the occupancy autoencoder the
+- ``autoencoder`` (the structure flow, optional): :class:`OccupancyAEConfig`, the occupancy autoencoder the
   structure flow then runs on (trained first, for ``optimisation.autoencoder_steps``).
 
 The bundled configs are one JSON file per name in this folder (``tiny``, ``compact``, ``paper``), with
@@ -24,8 +25,8 @@ read too, each key going to the section that holds it. A key or a section the sc
 raises :class:`ConfigError`, as does a bad value. :func:`resume_config` is the config a resumed run
 continues with: its saved one, refusing any given option that differs from it (``steps`` aside).
 
-This module imports no torch until a flow config is parsed (the command line lists the bundled
-names while it builds its parser).
+Every section's dataclass is here, and this module imports no torch (the command line lists the
+bundled names while it builds its parser); the models and the flow import their section from it.
 """
 
 from __future__ import annotations
@@ -37,12 +38,15 @@ from dataclasses import dataclass, field
 from typing import Any
 
 __all__ = ["CONFIG_DIR", "TASKS", "ConfigError", "Section", "parse_section", "VAEConfig", "DataConfig",
-           "OptimisationConfig", "TrainConfig", "available", "load_config", "config_document", "resume_config"]
+           "OptimisationConfig", "FlowConfig", "StructureFlowConfig", "OccupancyAEConfig", "LatentFlowConfig",
+           "TrainConfig", "available", "load_config", "config_document", "resume_config"]
 
 CONFIG_DIR = os.path.dirname(os.path.abspath(__file__))
 TASKS = ("vae", "structure", "latent")
 SECTIONS = ("model", "flow", "data", "optimisation", "autoencoder")
 NOUN = {"vae": "VAE", "structure": "flow", "latent": "flow"}  # "an unknown VAE config", "an unknown flow config"
+SIGMA_MIN = 1e-5  # the flow path's noise floor (``lato_model.flow.rectified``)
+CONDITIONS = ("none", "vertices")  # the structure flow's conditions
 
 
 class ConfigError(ValueError):
@@ -196,6 +200,105 @@ class OptimisationConfig(Section):
             raise ConfigError(f"autoencoder_steps must be >= 0, got {self.autoencoder_steps}")
 
 
+@dataclass(frozen=True)
+class FlowConfig:
+    """Training-time flow-matching knobs (stored with every run)."""
+
+    sigma_min: float = SIGMA_MIN
+    t_mean: float = 1.0   # logit-normal m
+    t_std: float = 1.0    # logit-normal s
+    p_uncond: float = 0.1  # probability of dropping the condition (classifier-free guidance)
+
+    def __post_init__(self):
+        if not 0.0 <= self.sigma_min < 1.0:
+            raise ValueError(f"sigma_min must be in [0, 1), got {self.sigma_min}")
+        if self.t_std <= 0:
+            raise ValueError(f"t_std must be > 0, got {self.t_std}")
+        if not 0.0 <= self.p_uncond <= 1.0:
+            raise ValueError(f"p_uncond must be in [0, 1], got {self.p_uncond}")
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+@dataclass(frozen=True)
+class StructureFlowConfig(Section):
+    """The structure flow's ``model`` section."""
+
+    WHAT = "structure-flow"
+
+    resolution: int = 32      # grid the flow runs on (the occupancy grid, or the autoencoder's latent grid)
+    channels: int = 1         # 1 for occupancy, the latent channels with an autoencoder
+    patch: int = 4
+    width: int = 128
+    depth: int = 4
+    heads: int = 4
+    mlp_ratio: float = 4.0
+    freq_dim: int = 256
+    qk_norm: bool = True
+    condition: str = "vertices"
+
+    def __post_init__(self):
+        if self.resolution % self.patch:
+            raise ValueError(f"resolution {self.resolution} is not divisible by patch {self.patch}")
+        if self.condition == "image":
+            raise ValueError("image conditioning needs DINOv2 features (see ImageEncoder); no encoder weights "
+                             "can be fetched here: use condition 'vertices' or 'none'")
+        if self.condition not in CONDITIONS:
+            raise ValueError(f"condition must be one of {CONDITIONS}, got {self.condition!r}")
+        if self.width % self.heads:
+            raise ValueError(f"width {self.width} is not divisible by heads {self.heads}")
+
+    @property
+    def tokens_per_axis(self) -> int:
+        return self.resolution // self.patch
+
+
+@dataclass(frozen=True)
+class OccupancyAEConfig(Section):
+    """The structure task's ``autoencoder`` section."""
+
+    WHAT = "occupancy-autoencoder"
+
+    resolution: int = 32   # occupancy grid
+    latent_channels: int = 8
+    downsample: int = 2    # 32^3 -> 16^3
+    width: int = 32
+
+    def __post_init__(self):
+        if self.downsample < 1 or self.downsample & (self.downsample - 1):
+            raise ValueError(f"downsample must be a power of two, got {self.downsample}")
+        if self.resolution % self.downsample:
+            raise ValueError(f"resolution {self.resolution} is not divisible by {self.downsample}")
+
+    @property
+    def latent_resolution(self) -> int:
+        return self.resolution // self.downsample
+
+
+@dataclass(frozen=True)
+class LatentFlowConfig(Section):
+    """The latent flow's ``model`` section."""
+
+    WHAT = "latent-flow"
+
+    channels: int = 16        # the VAE's latent channels
+    width: int = 128
+    depth: int = 4
+    heads: int = 4
+    window: int = 8           # attention window (voxels per axis); None: full attention per asset
+    mlp_ratio: float = 4.0
+    freq_dim: int = 256
+    qk_norm: bool = True
+    condition: str = "vertices"  # or "none"
+
+    def __post_init__(self):
+        if self.width % self.heads:
+            raise ValueError(f"width {self.width} is not divisible by heads {self.heads}")
+        if self.condition not in ("none", "vertices"):
+            raise ValueError(f"condition must be 'none' or 'vertices', got {self.condition!r}")
+
+
 def _section_classes(task: str) -> dict[str, tuple[type, str]]:
     """The sections a task has: name -> (dataclass, the name messages give it)."""
     if task == "vae":
@@ -203,16 +306,10 @@ def _section_classes(task: str) -> dict[str, tuple[type, str]]:
                 "optimisation": (OptimisationConfig, "optimisation")}
     if task not in TASKS:
         raise ConfigError(f"task must be one of {TASKS}, got {task!r}")
-    from lato_model.flow.rectified import FlowConfig
-
     if task == "structure":
-        from lato_model.models.structure_flow import OccupancyAEConfig, StructureFlowConfig
-
         return {"model": (StructureFlowConfig, "structure-flow"), "flow": (FlowConfig, "flow"),
                 "optimisation": (OptimisationConfig, "optimisation"),
                 "autoencoder": (OccupancyAEConfig, "occupancy-autoencoder")}
-    from lato_model.models.latent_flow import LatentFlowConfig
-
     return {"model": (LatentFlowConfig, "latent-flow"), "flow": (FlowConfig, "flow"),
             "optimisation": (OptimisationConfig, "optimisation")}
 

@@ -14,32 +14,9 @@ network gives both the conditional and the unconditional velocity (classifier-fr
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
-
 import torch
 
-SIGMA_MIN = 1e-5
-
-
-@dataclass(frozen=True)
-class FlowConfig:
-    """Training-time flow-matching knobs (stored with every run)."""
-
-    sigma_min: float = SIGMA_MIN
-    t_mean: float = 1.0   # logit-normal m
-    t_std: float = 1.0    # logit-normal s
-    p_uncond: float = 0.1  # probability of dropping the condition (classifier-free guidance)
-
-    def __post_init__(self):
-        if not 0.0 <= self.sigma_min < 1.0:
-            raise ValueError(f"sigma_min must be in [0, 1), got {self.sigma_min}")
-        if self.t_std <= 0:
-            raise ValueError(f"t_std must be > 0, got {self.t_std}")
-        if not 0.0 <= self.p_uncond <= 1.0:
-            raise ValueError(f"p_uncond must be in [0, 1], got {self.p_uncond}")
-
-    def to_dict(self) -> dict:
-        return asdict(self)
+from lato_model.configs import SIGMA_MIN, FlowConfig
 
 
 def _per_row(t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:

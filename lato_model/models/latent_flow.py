@@ -17,33 +17,9 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from lato_model.configs import Section
+from lato_model.configs import LatentFlowConfig
 from lato_model.models.dit import AdaLNBlock, FinalLayer, ScalarConditionEmbedder, TimestepEmbedder
 from lato_model.sparse import AbsolutePositionEmbedder, SparseSelfAttention, SparseTensor
-
-
-@dataclass(frozen=True)
-class LatentFlowConfig(Section):
-    """The latent flow's ``model`` section."""
-
-    WHAT = "latent-flow"
-
-    channels: int = 16        # the VAE's latent channels
-    width: int = 128
-    depth: int = 4
-    heads: int = 4
-    window: int = 8           # attention window (voxels per axis); None: full attention per asset
-    mlp_ratio: float = 4.0
-    freq_dim: int = 256
-    qk_norm: bool = True
-    condition: str = "vertices"  # or "none"
-
-    def __post_init__(self):
-        if self.width % self.heads:
-            raise ValueError(f"width {self.width} is not divisible by heads {self.heads}")
-        if self.condition not in ("none", "vertices"):
-            raise ValueError(f"condition must be 'none' or 'vertices', got {self.condition!r}")
-
 
 
 @dataclass(frozen=True)

@@ -13,14 +13,13 @@ which is off here because no encoder weights can be fetched).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Protocol
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from lato_model.configs import Section
+from lato_model.configs import OccupancyAEConfig, StructureFlowConfig
 from lato_model.models.dit import (
     AdaLNBlock,
     FinalLayer,
@@ -29,8 +28,6 @@ from lato_model.models.dit import (
     TimestepEmbedder,
     sincos_position,
 )
-
-CONDITIONS = ("none", "vertices")
 
 
 class ImageEncoder(Protocol):
@@ -41,40 +38,6 @@ class ImageEncoder(Protocol):
     ``condition="image"`` is refused rather than faked."""
 
     def __call__(self, images: torch.Tensor) -> torch.Tensor: ...
-
-
-@dataclass(frozen=True)
-class StructureFlowConfig(Section):
-    """The structure flow's ``model`` section."""
-
-    WHAT = "structure-flow"
-
-    resolution: int = 32      # grid the flow runs on (the occupancy grid, or the autoencoder's latent grid)
-    channels: int = 1         # 1 for occupancy, the latent channels with an autoencoder
-    patch: int = 4
-    width: int = 128
-    depth: int = 4
-    heads: int = 4
-    mlp_ratio: float = 4.0
-    freq_dim: int = 256
-    qk_norm: bool = True
-    condition: str = "vertices"
-
-    def __post_init__(self):
-        if self.resolution % self.patch:
-            raise ValueError(f"resolution {self.resolution} is not divisible by patch {self.patch}")
-        if self.condition == "image":
-            raise ValueError("image conditioning needs DINOv2 features (see ImageEncoder); no encoder weights "
-                             "can be fetched here: use condition 'vertices' or 'none'")
-        if self.condition not in CONDITIONS:
-            raise ValueError(f"condition must be one of {CONDITIONS}, got {self.condition!r}")
-        if self.width % self.heads:
-            raise ValueError(f"width {self.width} is not divisible by heads {self.heads}")
-
-    @property
-    def tokens_per_axis(self) -> int:
-        return self.resolution // self.patch
-
 
 
 def patchify(x: torch.Tensor, p: int) -> torch.Tensor:
@@ -144,28 +107,6 @@ def grid_to_voxels(grid: torch.Tensor, threshold: float = 0.0) -> torch.Tensor:
 
 
 # ---- the occupancy autoencoder of the paper config -------------------------------------------------
-
-@dataclass(frozen=True)
-class OccupancyAEConfig(Section):
-    """The structure task's ``autoencoder`` section."""
-
-    WHAT = "occupancy-autoencoder"
-
-    resolution: int = 32   # occupancy grid
-    latent_channels: int = 8
-    downsample: int = 2    # 32^3 -> 16^3
-    width: int = 32
-
-    def __post_init__(self):
-        if self.downsample < 1 or self.downsample & (self.downsample - 1):
-            raise ValueError(f"downsample must be a power of two, got {self.downsample}")
-        if self.resolution % self.downsample:
-            raise ValueError(f"resolution {self.resolution} is not divisible by {self.downsample}")
-
-    @property
-    def latent_resolution(self) -> int:
-        return self.resolution // self.downsample
-
 
 def _res_block(c: int) -> nn.Module:
     return nn.Sequential(nn.GroupNorm(min(8, c), c), nn.SiLU(), nn.Conv3d(c, c, 3, padding=1),
