@@ -26,10 +26,10 @@ _CHILD = r"""
 import sys, time
 t0, c0 = time.perf_counter(), time.process_time()
 import pipeline
-from pipeline.format.codec import SampleConfig, sample_row
 from pipeline.geometry.clean import clean_and_normalize
 from pipeline.io.load import load_asset
 from pipeline.run.normalize import preload
+from pipeline.run.sample import SampleConfig, sample_row
 preload()  # a worker's set-up: imports, and every numba kernel loaded from the cache (compiled when empty)
 t1, c1 = time.perf_counter(), time.process_time()
 def one():

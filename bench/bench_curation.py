@@ -5,8 +5,8 @@ near-duplicate comparison.
 
 For every clean mesh of a dataset folder (``DIR/meshes/*.parquet``), single thread, CPU time (the
 machine may be shared; CPU time does not count time other processes hold the cores), after a
-warm-up: (a) ``codec.sample_row`` at K points (the sample stage's work), (b) what
-``fidelity.sample_row_and_figures`` adds to it: the vertex map and ``fidelity.figures`` (the
+warm-up: (a) ``sample.sample_row`` at K points (the sample stage's work), (b) what
+``sample.sample_row_and_figures`` adds to it: the vertex map and ``fidelity.figures`` (the
 labels-only rebuild with the default face rule, matched against the clean faces). Prints the best
 of ``--repeat`` totals of each and (b)/(a) (target: at most 10%). Then the near-duplicate check:
 ``neardup.similarity`` of every mesh with a re-exported copy of itself (vertices reordered, noise below
@@ -32,9 +32,9 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from pipeline.eval.fidelity import figures, vertex_map_of  # noqa: E402
 from pipeline.format import schema as fmt  # noqa: E402
-from pipeline.format.codec import SampleConfig, sample_row, warm_up  # noqa: E402
 from pipeline.geometry.labels import vertex_octree  # noqa: E402
 from pipeline.geometry.neardup import similarity  # noqa: E402
+from pipeline.run.sample import SampleConfig, sample_row, warm_up  # noqa: E402
 
 
 def _cpu(fn, *args):

@@ -36,10 +36,10 @@ sys.path.insert(0, REPO)
 import numpy as np  # noqa: E402
 import pyarrow.parquet as pq  # noqa: E402
 
-from pipeline.format.codec import SampleConfig, warm_up  # noqa: E402
 from pipeline.run.executors import DaskExecutor  # noqa: E402
 from pipeline.run.normalize import NormalizeConfig, preload  # noqa: E402
 from pipeline.run.runner import RunConfig, run  # noqa: E402
+from pipeline.run.sample import SampleConfig, warm_up  # noqa: E402
 
 MANIFEST = os.path.join(REPO, "manifests", "sample_corpus.jsonl")
 
@@ -129,9 +129,9 @@ def _work_loop(args) -> float:
     """One process's loop over every asset (normalize + sample + labels, no isolation, no I/O of
     pieces or shards), after a warming pass: its seconds."""
     paths, config, start_at = args
-    from pipeline.eval.fidelity import sample_row_and_figures
     from pipeline.io.inputs import expand_inputs
     from pipeline.run.normalize import normalize_asset
+    from pipeline.run.sample import sample_row_and_figures
 
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     preload()

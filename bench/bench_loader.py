@@ -45,9 +45,10 @@ import torch  # noqa: E402
 
 torch.set_num_threads(1)
 
-from pipeline.format.codec import decode_row, warm_up  # noqa: E402
+from pipeline.format.codec import decode_row  # noqa: E402
 from pipeline.loader import StreamingMeshDataset  # noqa: E402
 from pipeline.loader import shards as loader_shards  # noqa: E402
+from pipeline.run.sample import warm_up  # noqa: E402
 
 
 def _timed(fn, repeat: int) -> tuple[float, float]:

@@ -57,12 +57,11 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 from pipeline.errors import AssetError, AssetStatus  # noqa: E402
-from pipeline.eval.fidelity import sample_row_and_figures  # noqa: E402
 from pipeline.format import schema as fmt  # noqa: E402
-from pipeline.format.codec import SampleConfig, row_stats, warm_up  # noqa: E402
 from pipeline.io.inputs import expand_inputs  # noqa: E402
 from pipeline.run.guard import children_cpu_seconds, run_guarded  # noqa: E402
 from pipeline.run.normalize import NormalizeConfig, normalize_asset, preload  # noqa: E402
+from pipeline.run.sample import SampleConfig, row_stats, sample_row_and_figures, warm_up  # noqa: E402
 
 SHARED = Path(os.environ.get("LATO_SHARED_CORPUS", ROOT.parent / "shared" / "corpus"))
 

@@ -97,8 +97,8 @@ def _args(p: dict, near: bool = True):
 def _config(args):
     """The run's config, built from the parsed options as ``lato shards`` builds it."""
     from pipeline.cli.options import curation_config, normalize_config
-    from pipeline.format.codec import SampleConfig
     from pipeline.run.runner import RunConfig
+    from pipeline.run.sample import SampleConfig
 
     sample = SampleConfig(n_points=args.points, seed=args.seed, base_resolution=args.resolution, levels=args.levels,
                           edge_fraction=args.edge_fraction, edge_voxels=args.edge_voxels, samples=not args.no_samples)
@@ -164,11 +164,10 @@ def _real_records(p: dict, config) -> dict:
     import numpy as np
 
     from pipeline.errors import AssetStatus
-    from pipeline.eval.fidelity import sample_row_and_figures
-    from pipeline.format.codec import row_stats
     from pipeline.io.inputs import AssetRef
     from pipeline.run.normalize import normalize_asset
     from pipeline.run.records import INPUT_FIELDS
+    from pipeline.run.sample import row_stats, sample_row_and_figures
 
     norm = replace(config.normalize, isolate=False)  # the guard's child would give the same record
     missing = os.path.join(p["inputs"], "objects", "missing.glb")

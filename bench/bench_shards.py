@@ -23,11 +23,11 @@ import tempfile
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
 
-from pipeline.format.codec import SampleConfig  # noqa: E402
 from pipeline.run.executors import DaskExecutor  # noqa: E402
 from pipeline.run.guard import children_cpu_seconds  # noqa: E402
 from pipeline.run.normalize import NormalizeConfig, preload  # noqa: E402
 from pipeline.run.runner import RunConfig, run  # noqa: E402
+from pipeline.run.sample import SampleConfig  # noqa: E402
 
 MANIFEST = os.path.join(REPO, "manifests", "sample_corpus.jsonl")
 

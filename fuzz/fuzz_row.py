@@ -20,12 +20,12 @@ import pipeline.geometry.vdf  # noqa: E402,F401
 with atheris.instrument_imports(include=["pipeline.format"]):
     from pipeline.format import codec  # noqa: E402
     from pipeline.format.rowcheck import CorruptRow  # noqa: E402
+from pipeline.run.sample import SampleConfig, sample_row  # noqa: E402
 
 _V = np.array([[-0.5, -0.5, -0.5], [0.5, -0.5, -0.5], [-0.5, 0.5, -0.5], [-0.5, -0.5, 0.5]], np.float32)
 _F = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]], np.int32)
-BASE = codec.sample_row("fuzz", _V, _F, [0, 0, 0], 1.0,
-                        codec.SampleConfig(n_points=64, edge_fraction=0.25, edge_voxels=True, base_resolution=8,
-                                           levels=1))
+BASE = sample_row("fuzz", _V, _F, [0, 0, 0], 1.0,
+                  SampleConfig(n_points=64, edge_fraction=0.25, edge_voxels=True, base_resolution=8, levels=1))
 BLOBS = [k for k, v in BASE.items() if isinstance(v, bytes)]
 INTS = [k for k, v in BASE.items() if isinstance(v, int) and not isinstance(v, bool)]
 

@@ -8,9 +8,10 @@ from typing import Callable
 
 import numpy as np
 
-from pipeline.format.codec import SampleConfig, compute, feature_arrays
+from pipeline.format.codec import feature_arrays
 from pipeline.format.ids import derive_asset_id
 from pipeline.geometry import vdf
+from pipeline.run.sample import SampleConfig, compute
 
 
 def process_asset(source, *, n_points: int = vdf.DEFAULT_N_POINTS, seed: int = 0, base_resolution: int = 128,

@@ -55,7 +55,7 @@ def cmd_normalize(args) -> int:
 
 
 def cmd_shards(args) -> int:
-    from pipeline.format.codec import SampleConfig
+    from pipeline.run.sample import SampleConfig
 
     validate_options(args)
     if args.dry_run_filters:

@@ -31,7 +31,7 @@ from pipeline.geometry.faces import DEFAULT_FACE_RULE, face_set
 from pipeline.geometry.labels import ascending3, linear_keys, voxel_centers
 
 __all__ = ["FIDELITY_KEYS", "FIDELITY_VERSION", "FIDELITY_RULES", "FidelityRule", "worst_decile", "figures",
-           "figures_from_row", "sample_row_and_figures", "vertex_map_of"]
+           "figures_from_row", "vertex_map_of"]
 
 FIDELITY_KEYS = ("oracle_face_recall", "oracle_face_precision", "collision_rate", "max_faces_per_edge")
 FIDELITY_VERSION = 1  # bump when the figures' definition changes (part of the sample stage's key)
@@ -150,16 +150,3 @@ def figures_from_row(row: dict, rule: str = DEFAULT_FACE_RULE) -> dict:
     finest = fmt.from_blob(row["vertex_voxels"], "<u2", 3).astype(np.int64)
     edges = fmt.from_blob(row["edges"], "<i4", 2)
     return figures(faces, vertex_map_of(vertices, finest, base << levels), finest, edges, base << levels, rule)
-
-
-def sample_row_and_figures(asset_id: str, vertices: np.ndarray, faces: np.ndarray, center, scale: float,
-                           config) -> tuple[dict, dict]:
-    """The sample stage's work for one clean mesh: its shard row (``codec.sample_row``) and ``figures``
-    (run together in the guarded child, so the figures count against the same time limit)."""
-    from pipeline.format import schema as fmt
-    from pipeline.format.codec import sample_row
-
-    row = sample_row(asset_id, vertices, faces, center, scale, config)
-    res = config.base_resolution << config.levels
-    finest = fmt.from_blob(row["vertex_voxels"], "<u2", 3).astype(np.int64)
-    return row, figures(faces, vertex_map_of(vertices, finest, res), finest, fmt.from_blob(row["edges"], "<i4", 2), res)

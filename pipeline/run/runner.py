@@ -34,7 +34,6 @@ from pipeline.errors import AssetError, AssetStatus, reason_pattern
 from pipeline.eval.fidelity import FIDELITY_RULES, FIDELITY_VERSION
 from pipeline.format import layout
 from pipeline.format import schema as fmt
-from pipeline.format.codec import SampleConfig, warm_up
 from pipeline.format.ids import derive_asset_id
 from pipeline.format.layout import file_digest
 from pipeline.format.manifest import code_version, manifest_json, write_manifest
@@ -51,6 +50,7 @@ from pipeline.run.guard import run_guarded
 from pipeline.run.normalize import NormalizeConfig, normalize_asset, preload
 from pipeline.run.outdir import prepare_out_dir, remove_unlisted
 from pipeline.run.records import INPUT_FIELDS, SAMPLE_FIELDS
+from pipeline.run.sample import SampleConfig, warm_up
 from pipeline.run.table import InputTable
 from pipeline.run.workdir import (
     Location,
@@ -149,9 +149,8 @@ def sample_task(batch: list[tuple[str, Location]], meshes: StageDir, stage: Stag
     Arrow's allocator and thread pool are not safe to use in a child forked from a threaded process.
     """
     from pipeline.errors import AssetError
-    from pipeline.eval.fidelity import sample_row_and_figures
-    from pipeline.format.codec import row_stats
     from pipeline.format.rowcheck import check_mesh_row
+    from pipeline.run.sample import row_stats, sample_row_and_figures
 
     preload()
     warm_up()

@@ -23,9 +23,10 @@ def warmup() -> dict:
     if _DONE:
         return _DONE
     start = time.perf_counter()
-    from pipeline.format.codec import SampleConfig, decode_row, sample_row, warm_up
+    from pipeline.format.codec import decode_row
     from pipeline.geometry.clean import clean_and_normalize
     from pipeline.geometry.faces import triangles_from_edges
+    from pipeline.run.sample import SampleConfig, sample_row, warm_up
 
     v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], np.float64)
     f = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]], np.int64)

@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from conftest import SAMPLE_CORPUS, load_normalized
-from pipeline.format.codec import SampleConfig, sample_row
 from pipeline.geometry import labels, vdf
+from pipeline.run.sample import SampleConfig, sample_row
 
 PINNED = [  # (mesh, K, R, edge_fraction, digest of the row's sample + label blobs)
     ("ply/pcu_bunny_duplicates.ply", 819_200, 128, 0.0,

@@ -8,6 +8,7 @@ from pipeline.errors import AssetError
 from pipeline.format import codec
 from pipeline.format.rowcheck import CorruptRow
 from pipeline.io.load import load_bytes
+from pipeline.run.sample import SampleConfig, sample_row
 
 
 def test_ply_header_repeating_a_property(tmp_path):
@@ -23,8 +24,8 @@ def test_row_whose_edge_samples_sit_on_collapsed_faces():
     # without a positive-area face was requested" from inside the feature kernels
     v = np.array([[-0.5, -0.5, -0.5], [0.5, -0.5, -0.5], [-0.5, 0.5, -0.5], [-0.5, -0.5, 0.5]], np.float32)
     f = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]], np.int32)
-    row = codec.sample_row("fuzz", v, f, [0, 0, 0], 1.0, codec.SampleConfig(n_points=64, edge_fraction=0.25,
-                                                                           base_resolution=8, levels=1))
+    row = sample_row("fuzz", v, f, [0, 0, 0], 1.0, SampleConfig(n_points=64, edge_fraction=0.25, base_resolution=8,
+                                                               levels=1))
     v[3] = v[0]
     row["vertices"] = v.tobytes()
     with pytest.raises(CorruptRow, match="does not decode"):

@@ -18,7 +18,6 @@ import pytest
 
 from conftest import SAMPLE_CORPUS
 from pipeline.errors import AssetError
-from pipeline.format.codec import SampleConfig
 from pipeline.io import remote
 from pipeline.io.gltf import resolve_url
 from pipeline.io.inputs import expand_inputs
@@ -26,6 +25,7 @@ from pipeline.io.load import load_asset
 from pipeline.run.executors import LocalExecutor
 from pipeline.run.normalize import NormalizeConfig
 from pipeline.run.runner import RunConfig, run
+from pipeline.run.sample import SampleConfig
 from s3_fixtures import make_bucket, s3_client, s3_options
 
 BUCKET = "lato-assets"

@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 from loader_fixtures import LEVELS, POINTS, RES
 
-from pipeline.format.codec import SampleConfig, compute
 from pipeline.geometry import labels
 from pipeline.loader import StreamingMeshDataset
+from pipeline.run.sample import SampleConfig, compute
 
 FAST = dict(n_knn=2, n_random=2)
 

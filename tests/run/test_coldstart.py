@@ -13,7 +13,8 @@ from conftest import REPO
 
 _COUNT = r"""
 import numpy as np, importlib, pkgutil, pipeline, pipeline.geometry
-from pipeline.format.codec import SampleConfig, sample_row, decode_row
+from pipeline.format.codec import decode_row
+from pipeline.run.sample import SampleConfig, sample_row
 v = np.array([[-0.5, -0.5, -0.5], [0.5, -0.5, -0.5], [-0.5, 0.5, -0.5], [-0.5, -0.5, 0.5]], np.float32)
 f = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]], np.int32)
 decode_row(sample_row("a", v, f, [0, 0, 0], 1.0, SampleConfig(n_points=1000)))

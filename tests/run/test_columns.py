@@ -90,8 +90,8 @@ def test_entries_without_summary_fields_still_index(tmp_path):
 
 
 def _config(**curation):
-    from pipeline.format.codec import SampleConfig
     from pipeline.run.curate import CurationConfig
+    from pipeline.run.sample import SampleConfig
 
     return RunConfig(sample=SampleConfig(n_points=64, base_resolution=8, levels=1), curation=CurationConfig(**curation))
 
