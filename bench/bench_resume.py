@@ -42,7 +42,7 @@ _RECORD = {  # a realistic normalize record (every assets.parquet column the sta
 
 def _stage(root: str):
     """The stage whose log is ``root/log.jsonl`` (no config, no pieces folder)."""
-    from pipeline.run.runner import NORM_SUMMARY
+    from pipeline.run.stages import NORM_SUMMARY
     from pipeline.run.workdir import LOG_FILE, StageDir
 
     stage = StageDir.__new__(StageDir)
@@ -82,7 +82,8 @@ def scan(root: str, n: int) -> None:
 
 
 def expand(manifest: str, n: int) -> None:
-    from pipeline.run.runner import Batches, batch_size, expand_inputs
+    from pipeline.run.schedule import Batches, batch_size
+    from pipeline.run.state import expand_inputs
 
     t = time.perf_counter()
     table = expand_inputs([manifest])  # the driver's input table (columns, streamed in)

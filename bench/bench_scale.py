@@ -392,9 +392,9 @@ def _phases(runner) -> list:
     import psutil
 
     proc, log = psutil.Process(), []
-    names = ["expand_inputs", "prepare_out_dir", "normalize_todo_rows", "_normalize_then_sample", "decide_inputs",
-             "_run_sample", "assemble", "_pack_jobs", "_run_packs",
-             "_manifest", "write_manifest", "remove_unlisted", "_summary"]
+    names = ["expand_inputs", "prepare_out_dir", "normalize_todo", "normalize_then_sample", "decide_inputs",
+             "sample_phase", "assemble", "pack_jobs", "run_packs",
+             "manifest", "write_manifest", "remove_unlisted", "summarize"]
     for name in names:
         fn = getattr(runner, name, None)
         if fn is None:
@@ -463,7 +463,7 @@ def _stub_tasks(p: dict, config):
     from pipeline.errors import AssetStatus
     from pipeline.format import schema as fmt
     from pipeline.geometry.neardup import descriptor
-    from pipeline.run.runner import input_stamp
+    from pipeline.run.tasks import input_stamp
     from pipeline.run.workdir import Location, LogEntry
 
     real = _real_records(p, config)
@@ -502,9 +502,9 @@ def _stub_tasks(p: dict, config):
 
 
 def _member_ids_class():
-    from pipeline.run import runner
+    from pipeline.run import assets
 
-    class MemberIds(runner._FileHash):
+    class MemberIds(assets.FileHash):
         """A packed file's hashes that also keep its members' ids (for the first run's stand-in rows)."""
 
         def __init__(self):
@@ -528,24 +528,24 @@ def drive(p: dict, what: str, mode: str) -> dict:
     """One driver run in this (fresh) process. ``what``: 'first' (packs, rows from the pool), 'resume'
     (the measured no-op resume) or 'resume-no-near' (the same with --no-near-duplicates); ``mode``: ''
     (measured, its steps timed), 'profile' or 'memory'."""
-    from pipeline.run import runner
+    from pipeline.run import assets, runner, tasks
     from pipeline.run.executors import make_executor
     from pipeline.run.normalize import preload
 
     # the first run only packs: no near-duplicate is in the data, so the statuses and files are the same
     args = _args(p, near=what in ("resume", "fresh"))
     config = _config(args)
-    runner.normalize_task = _no_compute("normalize task")
-    runner.sample_task = _no_compute("sample task")
+    tasks.normalize_task = _no_compute("normalize task")
+    tasks.sample_task = _no_compute("sample task")
     if what == "fresh":
         args.out = _fresh_folder(p, config)
-        runner.normalize_task, runner.sample_task = _stub_tasks(p, config)
+        tasks.normalize_task, tasks.sample_task = _stub_tasks(p, config)
     if what in ("first", "fresh"):
-        pack_task = runner.pack_task
-        pack_jobs = runner._pack_jobs
-        runner._FileHash = _member_ids_class()
-        runner.pack_task = lambda job: pack_task(dict(job, stage=_PoolRows(job["stage"], job["asset_ids"])))
-        runner._pack_jobs = lambda groups, hashed, *a: [
+        pack_task = tasks.pack_task
+        pack_jobs = runner.pack_jobs
+        assets.FileHash = _member_ids_class()
+        tasks.pack_task = lambda job: pack_task(dict(job, stage=_PoolRows(job["stage"], job["asset_ids"])))
+        runner.pack_jobs = lambda groups, hashed, *a: [
             dict(job, asset_ids=h.ids) for job, (_, h) in zip(pack_jobs(groups, hashed, *a), hashed)]
     phases = _phases(runner) if mode == "" and what != "first" else None
     before = _listed_files(p["run"])

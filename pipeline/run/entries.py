@@ -24,12 +24,13 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.json as pj
 
-__all__ = ["Entries", "Location", "source_hash", "location_hashes", "records_table", "release_memory"]
+__all__ = ["Entries", "Location", "source_hash", "location_hashes", "records_table", "release_memory", "take_entries"]
 
 CHUNK_BYTES = 8 << 20  # the log is read this much at a time
 FOLD_ENTRIES = 16384  # entries added (Python values) are moved into the arrays this many at a time
 _DTYPES = {"status": np.int16, "piece": np.int32, "row": np.int32, "offset": np.int64, "source": np.uint64}
 _JSON_BLOCK = 8 << 20
+FEW_ENTRIES = 64  # ``Entries.values`` of at most this many entries reads them one by one
 
 
 class Location(NamedTuple):
@@ -79,6 +80,15 @@ def location_hashes(piece_ids: np.ndarray, rows: np.ndarray, pieces: list) -> np
         blob = f"[{names[p]}, {r if r >= 0 else 'null'}]".encode("utf-8", "surrogatepass")
         out[i] = int.from_bytes(blake2b(blob, digest_size=8).digest(), "little") or 1
     return out
+
+
+def take_entries(column, at: np.ndarray):
+    """``column`` (a numpy or Arrow array of a stage's entries) at the entry numbers ``at``; where
+    ``at`` is -1 (no entry) the first entry's value, or 0 / null when the stage has none."""
+    safe = np.maximum(at, 0)
+    if isinstance(column, np.ndarray):
+        return column[safe] if len(column) else np.zeros(len(at), column.dtype)
+    return column.take(pa.array(safe, pa.int64())) if len(column) else pa.nulls(len(at), column.type)
 
 
 def records_table(blobs: list[bytes], schema: pa.Schema, ignore_other_keys: bool = False) -> pa.Table:
@@ -350,6 +360,14 @@ class Entries:
 
     def offset_of(self, entry: int) -> int:
         return int(self._value("offset", entry))
+
+    def values(self, name: str, entries: np.ndarray) -> np.ndarray:
+        """The numpy column ``name`` (``status``, ``piece``, ``row``, ``offset``, ``source``) at the
+        entry numbers ``entries`` (each >= 0); ``FEW_ENTRIES`` or fewer are read one by one, so a
+        question about one asset between appends joins no column."""
+        if len(entries) <= FEW_ENTRIES:
+            return np.array([self._value(name, e) for e in entries.tolist()], _DTYPES[name])
+        return self.column(name)[entries]
 
     def value_of(self, name: str, entry: int):
         """The summary field ``name`` of one entry (a Python value)."""

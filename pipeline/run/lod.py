@@ -45,16 +45,21 @@ from dataclasses import dataclass, field
 from functools import lru_cache
 
 import numpy as np
+import pyarrow as pa
 
 from pipeline.errors import AssetError, AssetStatus
 from pipeline.format import layout
-from pipeline.format.ids import asset_file_name
+from pipeline.format.ids import asset_file_name, uid_problem
 from pipeline.format.layout import write_file_atomic
 from pipeline.geometry.lod import decimate, densify
-from pipeline.io.inputs import AssetRef, expand_inputs, uid_problem
+from pipeline.io.inputs import AssetRef
+from pipeline.run.config import RunConfig
 from pipeline.run.guard import run_guarded
 from pipeline.run.normalize import NormalizeConfig, normalize_asset, preload
-from pipeline.run.runner import died_record, input_stamp, normalize_todo, run_stage
+from pipeline.run.resume import normalize_todo
+from pipeline.run.schedule import run_stage
+from pipeline.run.table import InputTable
+from pipeline.run.tasks import died_record, input_stamp
 from pipeline.run.workdir import LogEntry, StageDir
 
 __all__ = ["LOD_FILE", "SHARDS_MANIFEST", "LodConfig", "faces_uid", "is_level", "is_variant", "lod_asset", "run_lod",
@@ -239,25 +244,27 @@ def _code_digest() -> str:
 def stage_config(config: LodConfig) -> dict:
     """What decides the stage's outputs, which names its work folder: the config less the per-asset
     guards (they decide only which bad assets fail) and this module's code."""
-    from pipeline.run.runner import RunConfig
-
     return {"ratios": list(config.ratios), "faces": list(config.faces), "min_faces": config.min_faces,
             "max_overshoot": config.max_overshoot, "normalize": RunConfig(normalize=config.normalize).normalize_key(),
             "lod_code": _code_digest()}
 
 
-def _todo(stage: StageDir, refs: list[AssetRef], out_dir: str, retry_failed: bool,
-          storage_options: dict | None = None) -> list[AssetRef]:
-    """The inputs to run, in order: not committed, failed (with ``retry_failed``), committed from
-    another file than the one the input names now (as in the normalize stage; an object named by URL
-    by its stamp, read with fsspec's ``storage_options``), or committed with a variant file that is gone."""
-    stale = {r.work_key for r in normalize_todo(stage, refs, retry_failed, storage_options)}
+def _todo(stage: StageDir, table: InputTable, rows: np.ndarray, out_dir: str, retry_failed: bool,
+          storage_options: dict | None = None) -> np.ndarray:
+    """The rows (of ``rows``: first rows of their work keys) to run, ascending: not committed, failed
+    (with ``retry_failed``), committed from another file than the one the input names now (the
+    normalize stage's rule, ``resume.normalize_todo``: an object named by URL by its stamp, read with
+    fsspec's ``storage_options``), or committed with a variant file that is gone."""
+    stale = normalize_todo(stage, table, rows, retry_failed, storage_options)
+    kept = np.setdiff1d(rows, stale)
+    at = stage.entries.lookup(table.column("work_key").take(pa.array(kept, pa.int64())))
 
-    def files_gone(key: str) -> bool:
+    def files_gone(entry: int) -> bool:
         return any(lv["file"] and not os.path.isfile(os.path.join(out_dir, lv["file"]))
-                   for lv in stage.record(key)["levels"])
+                   for lv in stage.record_at(entry)["levels"])
 
-    return [r for r in refs if r.work_key in stale or files_gone(r.work_key)]
+    gone = [row for row, entry in zip(kept.tolist(), at.tolist()) if files_gone(entry)]
+    return np.sort(np.concatenate([stale, np.asarray(gone, np.int64)]))
 
 
 def remove_own_temporaries(out_dir: str) -> None:
@@ -276,19 +283,16 @@ def run_lod(inputs: list[str], out_dir: str, config: LodConfig, executor, progre
             retry_failed: bool = False) -> list[dict]:
     """Run the stage over ``inputs``, resuming committed work; write ``DIR/manifest.jsonl`` and
     ``DIR/lod.jsonl``; return the records (``lod.jsonl``'s, with the inputs' own columns)."""
-    refs = expand_inputs(inputs)
+    table = InputTable.expand(inputs)
     os.makedirs(os.path.join(out_dir, layout.MESHES_DIR), exist_ok=True)
     remove_own_temporaries(out_dir)
     stage = StageDir(out_dir, STAGE, stage_config(config), schema=None)  # no pieces: the variants are PLY files
     stage.load()
-    first: dict[str, AssetRef] = {}
-    for ref in refs:
-        first.setdefault(ref.work_key, ref)
-    distinct = list(first.values())  # each work key's first row, in input order
     options = config.normalize.storage_options
-    todo = _todo(stage, distinct, out_dir, retry_failed, options)
+    todo = _todo(stage, table, table.first_rows(), out_dir, retry_failed, options)  # each work key's first row
     run_stage(executor, lod_task, todo, lambda r: r.work_key, stage, (config, out_dir), _died, STAGE, progress,
-               source_of=lambda r: input_stamp(r, options))
+              source_of=lambda r: input_stamp(r, options), make=table.refs)
+    refs = table.refs(np.arange(len(table)))
     records = [rec for ref in refs for rec in _records(ref, stage.record(ref.work_key), out_dir)]
     records.sort(key=lambda r: (r["input_index"], is_level(r), -r["ratio"]))
     ok = [r for r in records if r["status"] == AssetStatus.OK]

@@ -13,7 +13,8 @@ import pytest
 from pipeline.format import schema as fmt
 from pipeline.run import decide
 from pipeline.run.entries import Entries, records_table, source_hash
-from pipeline.run.runner import NORM_RECORD, RunConfig, run
+from pipeline.run.runner import RunConfig, run
+from pipeline.run.stages import NORM_RECORD
 from pipeline.run.workdir import LogEntry, StageDir
 
 TETRA = "v 0 0 0\nv 1 0 0\nv 0 {a} 0\nv 0 0 {b}\nf 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4\n"

@@ -412,7 +412,7 @@ def test_a_run_killed_after_redoing_a_changed_file_resumes_to_the_new_file(tmp_p
     redoes nothing committed and still writes the new file's samples and packed files."""
     import shutil
 
-    from pipeline.run import runner
+    from pipeline.run import runner, tasks
 
     manifest, files = _uid_inputs(tmp_path)
     out = tmp_path / "out"
@@ -424,10 +424,10 @@ def test_a_run_killed_after_redoing_a_changed_file_resumes_to_the_new_file(tmp_p
         raise KeyboardInterrupt  # as a kill: nothing after this point runs
 
     if crash == "before sampling":
-        stage_job = runner.stage_job
-        monkeypatch.setattr(runner, "stage_job", lambda job, *a: die() if job[0] == "sample" else stage_job(job, *a))
+        stage_job = tasks.stage_job
+        monkeypatch.setattr(tasks, "stage_job", lambda job, *a: die() if job[0] == "sample" else stage_job(job, *a))
     else:
-        monkeypatch.setattr(runner, "_run_packs", die)
+        monkeypatch.setattr(runner, "run_packs", die)
     with pytest.raises(KeyboardInterrupt):
         shards(out, inputs=[manifest])
     monkeypatch.undo()

@@ -186,14 +186,14 @@ def test_bundled_corpus_storage_is_compact(tmp_path):
 
 def test_the_dataset_does_not_depend_on_how_the_work_was_batched(tmp_path, monkeypatch):
     # one asset per task, then 64: pieces differ, the dataset (manifest included) must not
-    from pipeline.run import runner
+    from pipeline.run import schedule
 
     args = ["--points", "2000", "--resolution", "16", "--levels", "1", "--workers", "0", "--quiet"]
     files = [str(SAMPLE_CORPUS / p) for p in ("glb/bevy_Fox.glb", "stl/trimesh_soup.stl",
                                                "obj/trimesh_negative_indices.obj", "off/trimesh_1002_tray_bottom.off")]
-    monkeypatch.setattr(runner, "batch_size", lambda n_items, n_workers: 1)
+    monkeypatch.setattr(schedule, "batch_size", lambda n_items, n_workers: 1)
     assert main(["shards", *files, "--out", str(tmp_path / "one"), *args]) == 0
-    monkeypatch.setattr(runner, "batch_size", lambda n_items, n_workers: 64)
+    monkeypatch.setattr(schedule, "batch_size", lambda n_items, n_workers: 64)
     assert main(["shards", *files, "--out", str(tmp_path / "all"), *args]) == 0
     for name in ("manifest.json", "meshes/meshes-00000.parquet", "shards/shard-00000.parquet"):
         assert (tmp_path / "one" / name).read_bytes() == (tmp_path / "all" / name).read_bytes(), name
