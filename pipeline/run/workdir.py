@@ -62,10 +62,11 @@ _SEGMENT = re.compile(r"(\d{12})\.jsonl")
 PIECES_DIR = "pieces"
 CONTENT_LIBRARIES = ("numpy", "numba", "pyarrow", "trimesh", "DracoPy", "pymeshlab", "manifold3d", "mapbox-earcut",
                      "ufbx", "pycollada", "usd-core", "alembic3d")  # Blender's own version is not known here
-# the modules whose code decides the bytes of the normalize and sample stages
+# the modules whose code decides the bytes of the normalize and sample stages (their pieces and
+# records): the computation of each, and the tasks that store it
 _STAGE_CODE = ("pipeline/geometry/*.py", "pipeline/format/schema.py", "pipeline/io/*.py",
                "pipeline/io/formats/*.py", "pipeline/run/normalize.py", "pipeline/run/topology.py",
-               "pipeline/run/sample.py", "pipeline/errors.py")
+               "pipeline/run/sample.py", "pipeline/run/tasks.py", "pipeline/errors.py")
 
 
 class LogEntry(NamedTuple):
