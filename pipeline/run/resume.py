@@ -6,8 +6,8 @@
   from another normalized mesh (its input was redone); ``needs_sample`` asks it of one asset (the
   overlapped phase, as each asset's status becomes final).
 
-An entry's source (``workdir.LogEntry.source``) is compared through the index's hash of it
-(``entries.source_hash``), for every asset at once.
+An entry's source (``workdir.LogEntry.source``) is compared by the hash the index keeps of it
+(``entries.source_hash``): no log line is read back to decide.
 """
 
 from __future__ import annotations
