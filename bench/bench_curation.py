@@ -88,7 +88,7 @@ def main() -> None:
     t_sample, t_fid, t_sim = best_sample, best_fid, best_sim
     n = len(meshes)
     print(f"{n} meshes, {faces_total:,} faces, K = {args.points:,}, single thread, CPU seconds, best of {args.repeat}")
-    print(f"sample stage (codec.sample_row):          {t_sample:8.2f} s  ({t_sample / n:.3f} s per asset)")
+    print(f"sample stage (sample.sample_row):         {t_sample:8.2f} s  ({t_sample / n:.3f} s per asset)")
     print(f"fidelity figures (vertex map + figures):  {t_fid:8.2f} s  ({t_fid / n:.4f} s per asset)")
     print(f"fidelity / sample stage:                  {100 * t_fid / t_sample:8.2f} %  (target <= 10%)")
     print(f"near-duplicate similarity, one pair:      {t_sim / n:8.4f} s per asset "
