@@ -3,7 +3,7 @@
 A file that an asset names (a glTF's buffers and images, an OBJ's material library) is confined to
 the asset's own folder, and that confinement must hold where the request *ends*, not only for the
 URI written in the file: a server that answers ``302 Found`` for ``buffer.bin`` may send the request
-to another host or out of the folder. So every HTTP(S) session this project opens (fsspec's
+to another host or out of the folder. So every HTTP(S) client this project opens (fsspec's
 ``get_client``, set by ``storage.fs_options``) carries an aiohttp trace hook that sees each redirect
 before it is followed; while a read runs under :func:`confined` its URL, and every hop it is
 redirected to, may only be redirected inside ``root``. Anything else ends the request with
@@ -74,7 +74,7 @@ def confined(url: str, root: str | None):
                     _ORIGIN.pop(hop, None)
 
 
-async def _on_redirect(session, context, params) -> None:
+async def _on_redirect(client, context, params) -> None:
     """aiohttp's ``on_request_redirect``: a confined URL may be sent only inside its folders."""
     url = str(params.url)
     with _LOCK:
@@ -94,7 +94,7 @@ async def _on_redirect(session, context, params) -> None:
 
 
 async def http_client(**kwargs):
-    """fsspec's ``get_client`` for HTTP(S): aiohttp's session with the redirect hook."""
+    """fsspec's ``get_client`` for HTTP(S): aiohttp's ClientSession with the redirect hook."""
     import aiohttp
 
     trace = aiohttp.TraceConfig()

@@ -224,13 +224,15 @@ def _compression(table: pa.Table, codec: str):
 
 
 def write_table_atomic(table: pa.Table, path: str, *, row_group_size: int | None = None,
-                       codec: str = COMPRESSION) -> None:
-    """Write a Parquet file under a temporary name in the same folder, then rename it into place."""
+                       codec: str = COMPRESSION, page_checksums: bool = False) -> None:
+    """Write a Parquet file under a temporary name in the same folder, then rename it into place.
+    ``page_checksums``: a CRC32 of every data page (verified by a reader that asks for it)."""
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     tmp = f"{path}.tmp-{uuid.uuid4().hex[:8]}"
     try:
         pq.write_table(table, tmp, compression=_compression(table, codec), row_group_size=row_group_size,
-                       write_statistics=["asset_id"] if "asset_id" in table.column_names else True)
+                       write_statistics=["asset_id"] if "asset_id" in table.column_names else True,
+                       write_page_checksum=page_checksums)
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):

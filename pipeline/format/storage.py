@@ -295,7 +295,9 @@ class Store:
         raise NotImplementedError
 
     # Parquet, through the same paths
-    def parquet_file(self, rel: str, memory_map: bool = False):
+    def parquet_file(self, rel: str, memory_map: bool = False, **kwargs):
+        """``pyarrow.parquet.ParquetFile`` of ``rel`` (``kwargs``: its options, e.g.
+        ``page_checksum_verification``)."""
         raise NotImplementedError
 
     def read_table(self, rel: str, **kwargs):
@@ -388,10 +390,10 @@ class LocalStore(Store):
             return None
         return f"stat:{st.st_size}:{st.st_mtime_ns}:{st.st_ctime_ns}:{st.st_ino}"
 
-    def parquet_file(self, rel: str, memory_map: bool = False):
+    def parquet_file(self, rel: str, memory_map: bool = False, **kwargs):
         import pyarrow.parquet as pq
 
-        return pq.ParquetFile(self.join(rel), memory_map=memory_map)
+        return pq.ParquetFile(self.join(rel), memory_map=memory_map, **kwargs)
 
     def read_table(self, rel: str, **kwargs):
         import pyarrow.parquet as pq
@@ -574,10 +576,10 @@ class FsspecStore(Store):
             return True
         raise NotImplementedError(f"{self.url}: {type(self.fs).__name__} has no conditional replace")
 
-    def parquet_file(self, rel: str, memory_map: bool = False):
+    def parquet_file(self, rel: str, memory_map: bool = False, **kwargs):
         import pyarrow.parquet as pq
 
-        return pq.ParquetFile(self.open(rel))
+        return pq.ParquetFile(self.open(rel), **kwargs)
 
     def read_table(self, rel: str, **kwargs):
         import pyarrow.parquet as pq

@@ -29,6 +29,7 @@ This module is the order of the phases; each has its room in ``pipeline.run``:
 from __future__ import annotations
 
 import json
+import sys
 import time
 
 import numpy as np
@@ -44,7 +45,7 @@ from pipeline.run.assets import assemble
 from pipeline.run.config import RunConfig
 from pipeline.run.entries import release_memory
 from pipeline.run.executors import LocalExecutor
-from pipeline.run.outdir import prepare_out_dir, remove_unlisted
+from pipeline.run.outdir import prepare_out_dir, remove_own_temporaries, remove_unlisted
 from pipeline.run.pack import file_groups, pack_jobs, run_packs, write_packed
 from pipeline.run.resume import normalize_todo, sample_todo
 from pipeline.run.schedule import normalize_then_sample, run_stage
@@ -58,7 +59,7 @@ from pipeline.run.state import (
     write_similarities,
 )
 from pipeline.run.summary import Summary, manifest, summarize
-from pipeline.run.workdir import StageDir
+from pipeline.run.workdir import CorruptPiece, StageDir
 
 __all__ = ["RunConfig", "Summary", "run"]
 
@@ -74,9 +75,36 @@ def run(inputs: list[str], out_dir: str | Store, config: RunConfig, executor=Non
 
     The driver's per-asset state is columns (``table.InputTable``, the stages' ``entries`` indexes,
     ``decide.Decisions``), and ``assets.parquet`` is written in row groups as the rows are assembled.
+
+    A committed piece found corrupt when it is read back (``workdir.CorruptPiece``: by a task or by
+    the driver, in this run or from an earlier one) is removed, said on stderr, and the run starts
+    its phases again: what was committed meanwhile is reused, and the assets of that piece are done
+    again. A piece found corrupt again once it was redone (the store or the disk is failing) raises.
     """
     executor = executor or LocalExecutor()
     started = time.perf_counter()
+    removed: set[tuple[str, str]] = set()
+    while True:
+        opened: list[StageDir] = []
+        try:
+            return _run_pass(inputs, out_dir, config, executor, started, opened, retry_failed=retry_failed,
+                             progress=progress, force=force, input_format=input_format,
+                             storage_options=storage_options)
+        except CorruptPiece as err:
+            stage = next((s for s in opened if s.name == err.stage), None)
+            if stage is None or (err.stage, err.piece) in removed:
+                raise
+            for s in opened:
+                s.close()  # what this pass committed stays committed
+            stage.remove_piece(err.piece)
+            removed.add((err.stage, err.piece))
+            print(f"lato: {err}; removed: its assets are done again", file=sys.stderr, flush=True)
+
+
+def _run_pass(inputs: list[str], out_dir, config: RunConfig, executor, started: float, opened: list, *,
+              retry_failed: bool, progress: bool, force: bool, input_format: str | None,
+              storage_options: dict | None) -> Summary:
+    """One pass of ``run`` (every phase); the stage folders it opens are added to ``opened``."""
     # the system allocator (trimmed after each phase: ``release_memory``) gives freed buffers back;
     # Arrow's default pool keeps what its reader threads once held
     pa.set_memory_pool(pa.system_memory_pool())
@@ -84,6 +112,7 @@ def run(inputs: list[str], out_dir: str | Store, config: RunConfig, executor=Non
     out_dir = open_output(out_dir, storage_options)
     prepare_out_dir(out_dir, writes_shards=config.sample is not None, force=force)
     norm_stage = normalize_stage(out_dir, config)
+    opened.append(norm_stage)
     first = table.first_rows()
     rules, banned = licence_rules(table, config.curation)  # banned[row]: index into rules, -1: none
     todo = normalize_todo(norm_stage, table, first[banned[first] < 0], retry_failed, config.normalize.storage_options)
@@ -97,6 +126,7 @@ def run(inputs: list[str], out_dir: str | Store, config: RunConfig, executor=Non
     samples = None
     if config.sample is not None and len(todo):
         samples = sample_stage(out_dir, config, norm_stage)
+        opened.append(samples)
         sampled_early = normalize_then_sample(executor, table, first, banned, todo, norm_stage, samples, config,
                                               retry_failed, progress, near)
     elif len(todo):
@@ -112,7 +142,9 @@ def run(inputs: list[str], out_dir: str | Store, config: RunConfig, executor=Non
     packs = [("meshes", file_groups(state.sizes(ok, "mesh"), config.shard_bytes, layout.MESH_FILE, ok))]
     norm_stage.entries.drop(*NORM_SUMMARY.names)  # what stays is what assets.parquet and the packed files need
     if config.sample is not None:
-        samples = sample_stage(out_dir, config, norm_stage) if samples is None else samples
+        if samples is None:
+            samples = sample_stage(out_dir, config, norm_stage)
+            opened.append(samples)
         ran["sample tasks run"] = sample_phase(executor, state, ok, norm_stage, samples, config, retry_failed,
                                                progress, sampled_early)
         sampled = state.dec.rows(decide.OK)
@@ -134,6 +166,7 @@ def run(inputs: list[str], out_dir: str | Store, config: RunConfig, executor=Non
     write_manifest(out_dir, manifest(totals, files, config))
     write_packed(out_dir, files)
     remove_unlisted(out_dir, files)
+    remove_own_temporaries(out_dir)  # a pack task's worker lost mid-write left one (its task ran again elsewhere)
     wall = time.perf_counter() - started
     summary = summarize(totals, len(table), out_dir.url, files, wall, executor)
     summary.timing.update(ran)

@@ -69,6 +69,19 @@ _STAGE_CODE = ("pipeline/geometry/*.py", "pipeline/format/schema.py", "pipeline/
                "pipeline/run/sample.py", "pipeline/run/tasks.py", "pipeline/errors.py")
 
 
+class CorruptPiece(Exception):
+    """A committed piece that cannot be read back whole: missing, truncated, a data page whose checksum
+    does not match, rows that do not decode. The driver removes it and does its work again
+    (``runner.run``); raised by the tasks too, so it pickles by its arguments."""
+
+    def __init__(self, stage: str, piece: str, reason: str):
+        super().__init__(stage, piece, reason)
+        self.stage, self.piece, self.reason = stage, piece, reason
+
+    def __str__(self) -> str:
+        return f"committed piece {self.stage}/{self.piece} cannot be read: {self.reason}"
+
+
 class LogEntry(NamedTuple):
     """One committed asset of a stage: one line of ``log.jsonl``.
 
@@ -357,23 +370,35 @@ class StageDir:
         piece of other content must get another name, since entries and packed files name pieces)."""
         rel = f"{PIECES_DIR}/{name_hash(chr(10).join(batch_keys))}.parquet"
         with self.store.staged(rel) as path:
-            fmt.write_table_atomic(fmt.table_from_rows(rows, self.schema), path, codec="none", row_group_size=1)
+            fmt.write_table_atomic(fmt.table_from_rows(rows, self.schema), path, codec="none", row_group_size=1,
+                                   page_checksums=True)
         return rel
 
     def read_rows(self, locations: list[Location]) -> pa.Table:
-        """The committed rows at ``locations``, in that order."""
+        """The committed rows at ``locations``, in that order. Raises ``CorruptPiece`` naming the first
+        piece that cannot be read back (missing, torn, a page whose checksum fails, another schema)."""
         files: dict[str, pq.ParquetFile] = {}
         parts = []
-        for piece, row in locations:
-            if piece not in files:
-                files[piece] = self.store.parquet_file(piece, memory_map=True)
-            parts.append(files[piece].read_row_group(row))
-        for f in files.values():
-            f.close()
-        return pa.concat_tables([p.cast(self.schema) for p in parts])
+        try:
+            for piece, row in locations:
+                try:
+                    if piece not in files:
+                        files[piece] = self.store.parquet_file(piece, memory_map=True, page_checksum_verification=True)
+                    parts.append(files[piece].read_row_group(row).cast(self.schema))
+                except (OSError, ValueError, KeyError, IndexError, pa.ArrowException) as err:
+                    raise CorruptPiece(self.name, piece, f"{type(err).__name__}: {err}") from None
+        finally:
+            for f in files.values():
+                f.close()
+        return pa.concat_tables(parts)
 
     def read_piece_row(self, location: Location) -> dict:
         return self.read_rows([location]).to_pylist()[0]
+
+    def remove_piece(self, piece: str) -> None:
+        """Delete a committed piece (one found corrupt): the next ``load`` forgets the keys it held."""
+        if self.store.exists(piece):
+            self.store.remove(piece)
 
     def __getstate__(self) -> dict:
         """Tasks get the folder, never the driver's million-entry index, its open log or its segments."""

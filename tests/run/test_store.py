@@ -473,6 +473,54 @@ def test_credential_headers_and_signed_urls_are_masked(tmp_path, capsys):
         assert SECRET not in str(refused.value)
 
 
+@pytest.mark.parametrize("damage", ["torn", "flipped"])
+@pytest.mark.parametrize("where", ["local", "s3"])
+def test_a_committed_piece_that_is_corrupt_is_done_again(endpoint, local_run, tmp_path, where, damage, capsys):
+    """A resume that has to read back committed pieces (of either stage) that were torn or had bytes
+    flipped (each data page carries a checksum) removes each, says so, redoes its assets and gives the
+    clean run's files."""
+    out = tmp_path / "out" if where == "local" else f"s3://{BUCKET}/corrupt-{damage}"
+    options = _cli_options(endpoint) if where == "s3" else []
+    assert main(_shards_args(out, *options)) == 0
+    client = _client(endpoint)
+    prefix = f"corrupt-{damage}"
+
+    def keys():
+        return _local_files(out) if where == "local" else _keys(endpoint, prefix)
+
+    def rewrite(rel, change):
+        if where == "local":
+            (out / rel).write_bytes(change((out / rel).read_bytes()))
+        else:
+            body = client.get_object(Bucket=BUCKET, Key=f"{prefix}/{rel}")["Body"].read()
+            client.put_object(Bucket=BUCKET, Key=f"{prefix}/{rel}", Body=change(body))
+
+    def torn(data):
+        return data[:len(data) // 2]
+
+    def flipped(data):
+        mid = len(data) // 2
+        return data[:mid] + bytes(b ^ 0xFF for b in data[mid:mid + 16]) + data[mid + 16:]
+
+    damaged = []
+    for pattern in ("_work/normalize-*/pieces/*.parquet", "_work/sample-*/pieces/*.parquet"):
+        damaged.append(sorted(k for k in keys() if fnmatch.fnmatch(k, pattern))[0])
+        rewrite(damaged[-1], torn if damage == "torn" else flipped)
+    for k in list(keys()):  # packing must read the pieces back
+        if k.startswith(("shards/", "meshes/")):
+            if where == "local":
+                (out / k).unlink()
+            else:
+                client.delete_object(Bucket=BUCKET, Key=f"{prefix}/{k}")
+    capsys.readouterr()
+    assert main(_shards_args(out, *options)) == 0
+    err = capsys.readouterr().err
+    for rel in damaged:
+        assert f"{rel.split('/', 1)[1]} cannot be read" in err and "removed: its assets are done again" in err, err
+    assert _data(keys()) == _data(_local_files(local_run))
+    assert main(["verify", str(out), *options]) == 0
+
+
 @pytest.mark.parametrize("where", ["local", "s3"])
 def test_a_committed_piece_that_is_gone_is_done_again(endpoint, local_run, tmp_path, where):
     """A resume whose committed pieces (of either stage) and packed files were deleted redoes only
