@@ -3,11 +3,12 @@ processes.
 
     .venv/bin/python bench/bench_guard.py [--meshes DIR] [--synthetic N] [--repeats R] [--skip-scaling]
 
-1. **Guard cost.** One in-process run (``lato shards --workers 0``: no Dask), guarded and with
-   ``--no-isolate``, over the bundled corpus and over ``--meshes DIR`` (any folder of meshes, e.g.
-   held-out assets) when given: the mean per-asset compute (``seconds`` + ``sample_seconds`` of
-   ``assets.parquet``, the ok assets), median of R runs after a warming run; the guard's cost is
-   guarded / unguarded - 1.
+1. **Guard cost.** In-process runs (``lato shards --workers 0``: no Dask), guarded and with
+   ``--no-isolate``, over the bundled corpus, the N synthetic meshes below and ``--meshes DIR`` (any
+   folder of meshes, e.g. held-out assets) when given: the mean per-asset compute (``seconds`` +
+   ``sample_seconds`` of ``assets.parquet``, the ok assets). Each configuration runs in a warmed
+   process of its own, the two in turns, R runs each; the guard's cost is the ratio of the medians
+   minus 1.
 2. **Scaling.** On a corpus of N synthetic meshes (distinct shapes of 20 k to 80 k faces) or on
    ``--meshes``: the wall seconds of a warmed ``lato shards`` run on a LocalCluster of 1 and of 2
    workers (cluster start-up excluded), against the machine's ceiling: the same per-asset work
@@ -44,41 +45,56 @@ from pipeline.run.sample import SampleConfig, warm_up  # noqa: E402
 MANIFEST = os.path.join(REPO, "manifests", "sample_corpus.jsonl")
 
 
-def per_asset_compute(inputs: list[str], config: RunConfig, repeats: int) -> float:
-    """Median over runs of the mean per-asset compute seconds (ok assets), in-process runs."""
-    warm = tempfile.mkdtemp(prefix="lato-bench-guard-")
-    run(inputs, warm, config, progress=False)
-    shutil.rmtree(warm)
-    means = []
-    for _ in range(repeats):
-        folder = tempfile.mkdtemp(prefix="lato-bench-guard-")
-        try:
-            run(inputs, folder, config, progress=False)
-            t = pq.read_table(os.path.join(folder, "assets.parquet"), columns=["status", "seconds", "sample_seconds"])
-            ok = np.asarray(t["status"].to_pylist()) == "ok"
-            total = np.asarray(t["seconds"].to_numpy(zero_copy_only=False), float) + \
-                np.nan_to_num(np.asarray(t["sample_seconds"].to_numpy(zero_copy_only=False), float))
-            means.append(float(total[ok].mean()))
-        finally:
-            shutil.rmtree(folder)
-    return statistics.median(means)
+def one_run(inputs: list[str], config: RunConfig) -> float:
+    """One in-process run into a fresh folder: the mean per-asset compute seconds of its ok assets."""
+    folder = tempfile.mkdtemp(prefix="lato-bench-guard-")
+    try:
+        run(inputs, folder, config, progress=False)
+        t = pq.read_table(os.path.join(folder, "assets.parquet"), columns=["status", "seconds", "sample_seconds"])
+        ok = np.asarray(t["status"].to_pylist()) == "ok"
+        total = np.asarray(t["seconds"].to_numpy(zero_copy_only=False), float) + \
+            np.nan_to_num(np.asarray(t["sample_seconds"].to_numpy(zero_copy_only=False), float))
+        return float(total[ok].mean())
+    finally:
+        shutil.rmtree(folder)
 
 
-def _per_asset_compute_in_process(args) -> float:
+def _runner(conn, inputs: list[str], config: RunConfig) -> None:
+    """A process of one configuration: warms, then runs once per request."""
     preload()
     warm_up()
-    return per_asset_compute(*args)
+    one_run(inputs, config)
+    conn.send("warm")
+    while conn.recv():
+        conn.send(one_run(inputs, config))
 
 
 def guard_cost(inputs: list[str], name: str, config: RunConfig, repeats: int) -> None:
-    """Each configuration in a fresh process of its own (a process that used guarded children keeps
-    their allocator setting), the unguarded one first."""
+    """The guarded and the unguarded configuration each in a process of its own (a process that used
+    guarded children keeps their allocator setting), both warmed, then run in turns, so that a
+    shared machine's load drifts over both alike; the median of each."""
+    ctx = mp.get_context("spawn")
     bare_config = replace(config, normalize=replace(config.normalize, isolate=False))
-    with mp.get_context("spawn").Pool(1, maxtasksperchild=1) as pool:
-        bare, guarded = pool.map(_per_asset_compute_in_process, [(inputs, bare_config, repeats),
-                                                                 (inputs, config, repeats)], chunksize=1)
+    ends, procs = [], []
+    for c in (bare_config, config):
+        mine, theirs = ctx.Pipe()
+        p = ctx.Process(target=_runner, args=(theirs, inputs, c), daemon=True)
+        p.start()
+        ends.append(mine)
+        procs.append(p)
+    for end in ends:
+        end.recv()
+    times: list[list[float]] = [[], []]
+    for _ in range(repeats):
+        for i, end in enumerate(ends):
+            end.send(True)
+            times[i].append(end.recv())
+    for end, p in zip(ends, procs):
+        end.send(False)
+        p.join()
+    bare, guarded = (statistics.median(t) for t in times)
     print(f"{name}: per-asset compute {guarded:.4f} s guarded, {bare:.4f} s --no-isolate: "
-          f"the guard costs {100 * (guarded / bare - 1):+.1f} % (median of {repeats}; "
+          f"the guard costs {100 * (guarded / bare - 1):+.1f} % (median of {repeats} runs in turns; "
           f"load average {os.getloadavg()[0]:.2f})")
 
 
@@ -178,7 +194,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--meshes", help="a folder of meshes (e.g. held-out assets) measured beside the bundled corpus")
     ap.add_argument("--synthetic", type=int, default=24, help="synthetic meshes for the scaling figure")
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--points", type=int, default=None, help="VDF points per asset (default: the run's default)")
     ap.add_argument("--skip-scaling", action="store_true")
     args = ap.parse_args()
@@ -190,17 +206,15 @@ def main() -> None:
     guard_cost([MANIFEST], "bundled corpus", config, args.repeats)
     if args.meshes:
         guard_cost([args.meshes], args.meshes, config, args.repeats)
-    if args.skip_scaling:
-        return
-    if args.meshes:
-        scaling([args.meshes], args.meshes, config, args.repeats)
-    else:
-        folder = tempfile.mkdtemp(prefix="lato-bench-synthetic-")
-        try:
-            synthetic_corpus(folder, args.synthetic)
-            scaling([folder], f"{args.synthetic} synthetic meshes", config, args.repeats)
-        finally:
-            shutil.rmtree(folder)
+    folder = tempfile.mkdtemp(prefix="lato-bench-synthetic-")
+    try:
+        synthetic_corpus(folder, args.synthetic)
+        name = f"{args.synthetic} synthetic meshes"
+        guard_cost([folder], name, config, args.repeats)
+        if not args.skip_scaling:
+            scaling([args.meshes or folder], args.meshes or name, config, args.repeats)
+    finally:
+        shutil.rmtree(folder)
 
 
 if __name__ == "__main__":

@@ -66,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except Exception as err:  # noqa: BLE001 - a filesystem or a store that refused: one line; anything else raises
         what = storage_failure(err) if isinstance(err, OSError) else None
-        what = what or store_failure(err)
+        what = what or store_failure(err) or _corrupt_again(err)
         if what is None:
             raise
         print(f"lato {args.command}: error: {printable(what)}", file=sys.stderr)
@@ -74,6 +74,15 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
+
+
+def _corrupt_again(err: BaseException) -> str | None:
+    """A committed piece corrupt again after the run redid it (``runner.run``): the disk or store fails."""
+    from pipeline.run.workdir import CorruptPiece
+
+    if isinstance(err, CorruptPiece):
+        return f"{err}, again after its work was redone: the disk or the store is failing (check it, then run again)"
+    return None
 
 
 # what the filesystem refused: a full disk or quota, a permission, a read-only filesystem

@@ -521,6 +521,29 @@ def test_a_committed_piece_that_is_corrupt_is_done_again(endpoint, local_run, tm
     assert main(["verify", str(out), *options]) == 0
 
 
+def test_a_piece_corrupt_again_after_it_was_redone_ends_the_run_in_one_line(tmp_path, monkeypatch, capsys):
+    """A disk that tears every piece the sample stage writes: the piece is removed and redone once,
+    then the run ends with exit 2 and one line saying the disk or store is failing."""
+    from pipeline.run import workdir
+
+    write = workdir.StageDir.write_piece
+
+    def tearing(self, batch_keys, rows):
+        rel = write(self, batch_keys, rows)
+        if self.name.startswith("sample-"):
+            path = os.path.join(self.root, rel)
+            with open(path, "r+b") as fh:
+                fh.truncate(os.path.getsize(path) // 2)
+        return rel
+
+    monkeypatch.setattr(workdir.StageDir, "write_piece", tearing)
+    capsys.readouterr()
+    assert main(_shards_args(tmp_path / "out")) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert "removed: its assets are done again" in err[0], err
+    assert len(err) == 2 and "again after its work was redone: the disk or the store is failing" in err[1], err
+
+
 @pytest.mark.parametrize("where", ["local", "s3"])
 def test_a_committed_piece_that_is_gone_is_done_again(endpoint, local_run, tmp_path, where):
     """A resume whose committed pieces (of either stage) and packed files were deleted redoes only
