@@ -11,10 +11,11 @@ processes.
    minus 1.
 2. **Scaling.** On a corpus of N synthetic meshes (distinct shapes of 20 k to 80 k faces) or on
    ``--meshes``: the wall seconds of a warmed ``lato shards`` run on a LocalCluster of 1 and of 2
-   workers (cluster start-up excluded), against the machine's ceiling: the same per-asset work
-   (normalize + sample + labels, no pipeline orchestration) in one process alone and in two
-   independent processes at once, each timing its own loop after warming. Printed: the 2-worker
-   speed-up, the ceiling and their ratio.
+   workers (cluster start-up excluded; shards of 64 MiB, so that several files are packed in
+   parallel as on a large run), against the machine's ceiling: the same per-asset work (normalize +
+   sample + labels, no pipeline orchestration) in one process alone and in two independent
+   processes at once, each timing its own loop after warming. Each measurement takes turns with its
+   counterpart, medians of R. Printed: the 2-worker speed-up, the ceiling and their ratio.
 
 Figures depend on the machine's load (a shared CPU): the load average is printed with them.
 """
@@ -123,77 +124,121 @@ def synthetic_corpus(folder: str, n: int) -> list[str]:
     return paths
 
 
-def dask_wall(inputs: list[str], workers: int, config: RunConfig, repeats: int) -> float:
-    executor = DaskExecutor(n_workers=workers, worker_setup=preload)
+def dask_walls(inputs: list[str], config: RunConfig, repeats: int) -> dict[int, float]:
+    """Median wall seconds of a warmed run on a LocalCluster of 1 and of 2 workers; both clusters stay
+    up and take turns, so that a shared machine's load drifts over both alike."""
+    executors = {n: DaskExecutor(n_workers=n, worker_setup=preload) for n in (1, 2)}
+    walls: dict[int, list[float]] = {1: [], 2: []}
     try:
-        warm = tempfile.mkdtemp(prefix="lato-bench-guard-")
-        run(inputs, warm, config, executor, progress=False)
-        shutil.rmtree(warm)
-        walls = []
+        for n, executor in executors.items():
+            warm = tempfile.mkdtemp(prefix="lato-bench-guard-")
+            run(inputs, warm, config, executor, progress=False)
+            shutil.rmtree(warm)
         for _ in range(repeats):
-            folder = tempfile.mkdtemp(prefix="lato-bench-guard-")
-            t = time.perf_counter()
-            run(inputs, folder, config, executor, progress=False)
-            walls.append(time.perf_counter() - t)
-            shutil.rmtree(folder)
-        return statistics.median(walls)
+            for n, executor in executors.items():
+                folder = tempfile.mkdtemp(prefix="lato-bench-guard-")
+                t = time.perf_counter()
+                run(inputs, folder, config, executor, progress=False)
+                walls[n].append(time.perf_counter() - t)
+                shutil.rmtree(folder)
     finally:
-        executor.close()
+        for executor in executors.values():
+            executor.close()
+    return {n: statistics.median(w) for n, w in walls.items()}
 
 
-def _work_loop(args) -> float:
-    """One process's loop over every asset (normalize + sample + labels, no isolation, no I/O of
-    pieces or shards), after a warming pass: its seconds."""
-    paths, config, start_at = args
+def _work_loop(conn, paths: list[str], config: RunConfig) -> None:
+    """A process that runs the per-asset work of every asset (normalize + sample + labels, no isolation,
+    no pieces or shards) once per request, after a warming pass, and answers with its seconds."""
     from pipeline.io.inputs import expand_inputs
     from pipeline.run.normalize import normalize_asset
     from pipeline.run.sample import sample_row_and_figures
 
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
     preload()
     warm_up()
     refs = expand_inputs(paths)
     norm = replace(config.normalize, isolate=False)
 
-    def once():
+    def once() -> float:
+        t = time.perf_counter()
         for ref in refs:
             record, mesh = normalize_asset(ref, norm)
             if mesh is not None:
                 sample_row_and_figures(record["asset_id"], mesh.vertices, mesh.faces, mesh.center, mesh.scale,
                                        config.sample)
+        return time.perf_counter() - t
 
     once()
-    while time.time() < start_at:  # the processes of one measurement start their timed loops together
-        time.sleep(0.01)
-    t = time.perf_counter()
+    conn.send("warm")
+    while conn.recv():
+        conn.send(once())
+
+
+def _pipeline_loop(conn, paths: list[str], config: RunConfig) -> None:
+    """A process that runs the whole pipeline in-process (``lato shards --workers 0``: pieces, packing,
+    manifests; no Dask) into a fresh folder once per request, after a warming run: its seconds."""
+    preload()
+    warm_up()
+
+    def once() -> float:
+        folder = tempfile.mkdtemp(prefix="lato-bench-guard-")
+        t = time.perf_counter()
+        run(paths, folder, config, progress=False)
+        seconds = time.perf_counter() - t
+        shutil.rmtree(folder)
+        return seconds
+
     once()
-    return time.perf_counter() - t
+    conn.send("warm")
+    while conn.recv():
+        conn.send(once())
 
 
-def ceiling(paths: list[str], config: RunConfig) -> float:
-    """Two independent processes' speed-up over one on the same work (each its own loop)."""
+def ceiling(paths: list[str], config: RunConfig, repeats: int, loop=_work_loop) -> float:
+    """The machine's 2-process speed-up on the same work: two warmed processes, in turns one alone and
+    both at once (each timing its own loop); 2 x the median alone / the median of the slower of the two."""
     ctx = mp.get_context("spawn")
-    with ctx.Pool(1) as pool:
-        alone = pool.map(_work_loop, [(paths, config, 0.0)])[0]
-    with ctx.Pool(2) as pool:
-        start_at = time.time() + 25.0  # after both have imported and warmed
-        both = pool.map(_work_loop, [(paths, config, start_at)] * 2)
-    return 2 * alone / max(both)
+    ends, procs = [], []
+    for _ in range(2):
+        mine, theirs = ctx.Pipe()
+        p = ctx.Process(target=loop, args=(theirs, paths, config), daemon=True)
+        p.start()
+        ends.append(mine)
+        procs.append(p)
+    for end in ends:
+        end.recv()
+    alone, both = [], []
+    for _ in range(repeats):
+        ends[0].send(True)
+        alone.append(ends[0].recv())
+        for end in ends:
+            end.send(True)
+        both.append(max(end.recv() for end in ends))
+    for end, p in zip(ends, procs):
+        end.send(False)
+        p.join()
+    return 2 * statistics.median(alone) / statistics.median(both)
 
 
 def scaling(inputs: list[str], name: str, config: RunConfig, repeats: int) -> None:
-    one = dask_wall(inputs, 1, config, repeats)
-    two = dask_wall(inputs, 2, config, repeats)
-    top = ceiling(inputs, config)
-    print(f"{name}: lato shards on 1 Dask worker {one:.2f} s, on 2 workers {two:.2f} s: {one / two:.2f}x; "
-          f"the machine's ceiling (2 independent processes, same work) {top:.2f}x; "
-          f"2 workers reach {one / two / top:.2f} of it (median of {repeats}; load average {os.getloadavg()[0]:.2f})")
+    walls = dask_walls(inputs, config, repeats)
+    top = ceiling(inputs, config, repeats)
+    whole = ceiling(inputs, config, repeats, _pipeline_loop)
+    speedup = walls[1] / walls[2]
+    print(f"{name}: lato shards on 1 Dask worker {walls[1]:.2f} s, on 2 workers {walls[2]:.2f} s: {speedup:.2f}x "
+          f"(medians of {repeats} in turns; shards of {config.shard_bytes >> 20} MiB)")
+    print(f"  the machine's ceiling, 2 independent processes: {top:.2f}x on the per-asset work alone (2 workers "
+          f"reach {speedup / top:.2f} of it), {whole:.2f}x on the whole in-process pipeline (2 workers reach "
+          f"{speedup / whole:.2f} of it); load average {os.getloadavg()[0]:.2f}")
 
 
 def main() -> None:
+    import logging
+
+    logging.getLogger("distributed").setLevel(logging.ERROR)
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--meshes", help="a folder of meshes (e.g. held-out assets) measured beside the bundled corpus")
-    ap.add_argument("--synthetic", type=int, default=24, help="synthetic meshes for the scaling figure")
+    ap.add_argument("--synthetic", type=int, default=48, help="synthetic meshes (guard cost and scaling)")
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--points", type=int, default=None, help="VDF points per asset (default: the run's default)")
     ap.add_argument("--skip-scaling", action="store_true")
@@ -211,8 +256,9 @@ def main() -> None:
         synthetic_corpus(folder, args.synthetic)
         name = f"{args.synthetic} synthetic meshes"
         guard_cost([folder], name, config, args.repeats)
-        if not args.skip_scaling:
-            scaling([args.meshes or folder], args.meshes or name, config, args.repeats)
+        if not args.skip_scaling:  # shards of 64 MiB: several files, packed in parallel as on a large run
+            scaling([args.meshes or folder], args.meshes or name, replace(config, shard_bytes=64 << 20),
+                    args.repeats)
     finally:
         shutil.rmtree(folder)
 

@@ -30,6 +30,7 @@ from pipeline.run.runner import RunConfig, run  # noqa: E402
 from pipeline.run.sample import SampleConfig  # noqa: E402
 
 MANIFEST = os.path.join(REPO, "manifests", "sample_corpus.jsonl")
+INPUTS = [MANIFEST]  # what every mode runs on (--synthetic N: a folder of N synthetic meshes instead)
 
 
 def runs(workers: int, config: RunConfig, repeats: int) -> list[dict]:
@@ -38,11 +39,11 @@ def runs(workers: int, config: RunConfig, repeats: int) -> list[dict]:
     try:
         # warm the workers (imports, numba kernels) on a throwaway run, as a long job would be
         warm = tempfile.mkdtemp(prefix="lato-bench-warm-")
-        run([MANIFEST], warm, config, executor, progress=False)
+        run([INPUTS[0]], warm, config, executor, progress=False)
         shutil.rmtree(warm)
         for _ in range(repeats):
             folder = tempfile.mkdtemp(prefix="lato-bench-")
-            out.append(run([MANIFEST], folder, config, executor, progress=False).timing)
+            out.append(run([INPUTS[0]], folder, config, executor, progress=False).timing)
             shutil.rmtree(folder)
     finally:
         executor.close()
@@ -59,13 +60,13 @@ def breakdown(config: RunConfig) -> None:
 
     preload()
     warm = tempfile.mkdtemp(prefix="lato-bench-warm-")
-    run([MANIFEST], warm, config, progress=False)
+    run([INPUTS[0]], warm, config, progress=False)
     shutil.rmtree(warm)
     folder = tempfile.mkdtemp(prefix="lato-bench-")
     before = resource.getrusage(resource.RUSAGE_SELF), children_cpu_seconds()
     profile = cProfile.Profile()
     profile.enable()
-    summary = run([MANIFEST], folder, config, progress=False)
+    summary = run([INPUTS[0]], folder, config, progress=False)
     profile.disable()
     after = resource.getrusage(resource.RUSAGE_SELF), children_cpu_seconds()
     shutil.rmtree(folder)
@@ -138,12 +139,12 @@ def timeline(config: RunConfig, workers: int = 2) -> None:
     executor = DaskExecutor(n_workers=workers, worker_setup=preload)
     try:
         warm = tempfile.mkdtemp(prefix="lato-bench-warm-")
-        run([MANIFEST], warm, config, executor, progress=False)
+        run([INPUTS[0]], warm, config, executor, progress=False)
         shutil.rmtree(warm)
         folder = tempfile.mkdtemp(prefix="lato-bench-")
         with get_task_stream(executor.client) as stream:
             t0 = time.time()
-            summary = run([MANIFEST], folder, config, executor, progress=False)
+            summary = run([INPUTS[0]], folder, config, executor, progress=False)
             t1 = time.time()
         shutil.rmtree(folder)
     finally:
@@ -180,8 +181,18 @@ def main() -> None:
     parser.add_argument("--breakdown", action="store_true", help="only: where an in-process run's CPU time goes")
     parser.add_argument("--timeline", type=int, metavar="WORKERS", default=None,
                         help="only: one run on WORKERS workers with each worker's busy and idle time and every task")
+    parser.add_argument("--shard-mib", type=int, default=256, help="shard size target (MiB)")
+    parser.add_argument("--synthetic", type=int, default=None, metavar="N",
+                        help="run on N synthetic meshes of 20 k to 80 k faces (bench_guard.py's) instead")
     args = parser.parse_args()
-    config = RunConfig(normalize=NormalizeConfig(), sample=SampleConfig(n_points=args.points))
+    config = RunConfig(normalize=NormalizeConfig(), sample=SampleConfig(n_points=args.points),
+                       shard_bytes=args.shard_mib << 20)
+    if args.synthetic:
+        from bench_guard import synthetic_corpus
+
+        folder = tempfile.mkdtemp(prefix="lato-bench-synthetic-")
+        synthetic_corpus(folder, args.synthetic)
+        INPUTS[0] = folder
     if args.breakdown:
         breakdown(config)
         return
