@@ -41,12 +41,14 @@ _RECORD = {  # a realistic normalize record (every assets.parquet column the sta
 
 
 def _stage(root: str):
-    """The stage whose log is ``root/log.jsonl`` (no config, no pieces folder)."""
+    """The stage whose log is ``root/log.jsonl`` and whose pieces are ``root/pieces/`` (no config)."""
+    from pipeline.format.storage import open_output
     from pipeline.run.stages import NORM_SUMMARY
     from pipeline.run.workdir import LOG_FILE, StageDir
 
     stage = StageDir.__new__(StageDir)
     stage.root, stage.log_path, stage._fh = root, os.path.join(root, LOG_FILE), None
+    stage.store = open_output(root)
     stage.summary = NORM_SUMMARY  # the record fields the driver's index keeps, as a run's normalize stage
     stage.load_empty()
     return stage
@@ -57,6 +59,9 @@ def write_log(folder: str, n: int) -> str:
     from pipeline.run.workdir import LogEntry
 
     stage = _stage(folder)
+    os.makedirs(os.path.join(folder, "pieces"), exist_ok=True)
+    for piece in range(-(-n // 64)):  # the pieces the log names are there (empty: the scan lists, never reads them)
+        open(os.path.join(folder, "pieces", f"{piece:032x}.parquet"), "wb").close()
     for start in range(0, n, 64):
         stage.append([LogEntry(f"uid:objaverse-{i:08d}", dict(_RECORD, asset_id=f"{i:032x}", source_sha256=f"{i:064x}",
                                                               geometry_hash=f"{i:064x}"),
