@@ -46,7 +46,7 @@ class NormalizeConfig:
     max_bytes: int = 512 << 20
     timeout_s: float = 300.0
     max_memory_gb: float = 8.0
-    isolate: bool = True  # run each asset in a forked child (set False only to debug)
+    isolate: bool = True  # run each asset in the guard's child process (set False only to debug)
     storage_options: dict | None = field(default=None, compare=False, repr=False)
 
     def limits(self) -> GuardLimits | None:
@@ -140,8 +140,8 @@ def _fetch(url: str, config: NormalizeConfig, read=_read_url) -> bytes:
     or an archive member's), read in this process within the per-asset time limit (``--timeout``; none
     with ``isolate`` off).
 
-    Not in a forked child: a child opens the store anew (about 0.3 s an asset on S3, its client and
-    connections) and would build an archive's index again, this process reuses its own. A host that
+    Not in the guard's child: the asset's id is the hash of these bytes, taken here, and this process
+    keeps an archive's index for the archive's next member (a child is replaced now and then). A host that
     stalls fails the asset when the limit passes; its request is left to end by the store's own
     timeouts, in a daemon thread."""
     if not config.isolate:
