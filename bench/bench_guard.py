@@ -127,7 +127,10 @@ def synthetic_corpus(folder: str, n: int) -> list[str]:
 def dask_walls(inputs: list[str], config: RunConfig, repeats: int) -> dict[int, float]:
     """Median wall seconds of a warmed run on a LocalCluster of 1 and of 2 workers; both clusters stay
     up and take turns, so that a shared machine's load drifts over both alike."""
+    import logging
+
     executors = {n: DaskExecutor(n_workers=n, worker_setup=preload) for n in (1, 2)}
+    logging.getLogger("distributed").setLevel(logging.ERROR)  # the second cluster's start reset it
     walls: dict[int, list[float]] = {1: [], 2: []}
     try:
         for n, executor in executors.items():
@@ -233,9 +236,6 @@ def scaling(inputs: list[str], name: str, config: RunConfig, repeats: int) -> No
 
 
 def main() -> None:
-    import logging
-
-    logging.getLogger("distributed").setLevel(logging.ERROR)
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--meshes", help="a folder of meshes (e.g. held-out assets) measured beside the bundled corpus")
     ap.add_argument("--synthetic", type=int, default=48, help="synthetic meshes (guard cost and scaling)")
