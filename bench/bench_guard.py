@@ -127,10 +127,7 @@ def synthetic_corpus(folder: str, n: int) -> list[str]:
 def dask_walls(inputs: list[str], config: RunConfig, repeats: int) -> dict[int, float]:
     """Median wall seconds of a warmed run on a LocalCluster of 1 and of 2 workers; both clusters stay
     up and take turns, so that a shared machine's load drifts over both alike."""
-    import logging
-
     executors = {n: DaskExecutor(n_workers=n, worker_setup=preload) for n in (1, 2)}
-    logging.getLogger("distributed").setLevel(logging.ERROR)  # the second cluster's start reset it
     walls: dict[int, list[float]] = {1: [], 2: []}
     try:
         for n, executor in executors.items():
@@ -144,8 +141,8 @@ def dask_walls(inputs: list[str], config: RunConfig, repeats: int) -> dict[int, 
                 run(inputs, folder, config, executor, progress=False)
                 walls[n].append(time.perf_counter() - t)
                 shutil.rmtree(folder)
-    finally:
-        for executor in executors.values():
+    finally:  # the last started first: each cluster puts back the log level it found when it started
+        for executor in reversed(executors.values()):
             executor.close()
     return {n: statistics.median(w) for n, w in walls.items()}
 
