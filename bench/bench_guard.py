@@ -60,39 +60,91 @@ def one_run(inputs: list[str], config: RunConfig) -> float:
         shutil.rmtree(folder)
 
 
-def _runner(conn, inputs: list[str], config: RunConfig) -> None:
-    """A process of one configuration: warms, then runs once per request."""
+class _Measurers:
+    """Warmed processes, one per ``(kind, config)``, each timing one measurement (``_measure``) per
+    request; used as a context manager."""
+
+    def __init__(self, kinds_configs: list[tuple[str, RunConfig]], paths: list[str]):
+        ctx = mp.get_context("spawn")
+        self.ends, self.procs = [], []
+        for kind, config in kinds_configs:
+            mine, theirs = ctx.Pipe()
+            p = ctx.Process(target=_serve, args=(theirs, kind, paths, config), daemon=True)
+            p.start()
+            self.ends.append(mine)
+            self.procs.append(p)
+        for end in self.ends:
+            end.recv()  # warmed
+
+    def times(self, which: list[int]) -> list[float]:
+        """One measurement of each process in ``which``, all at once."""
+        for i in which:
+            self.ends[i].send(True)
+        return [self.ends[i].recv() for i in which]
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        for end, p in zip(self.ends, self.procs):
+            end.send(False)
+            p.join()
+
+
+def _serve(conn, kind: str, paths: list[str], config: RunConfig) -> None:
     preload()
     warm_up()
-    one_run(inputs, config)
+    once = _measure(kind, paths, config)
+    once()
     conn.send("warm")
     while conn.recv():
-        conn.send(one_run(inputs, config))
+        conn.send(once())
+
+
+def _measure(kind: str, paths: list[str], config: RunConfig):
+    """What one request times: ``compute``: an in-process run's mean per-asset compute (``one_run``);
+    ``pipeline``: an in-process run's wall seconds (``lato shards --workers 0``: pieces, packing,
+    manifests; no Dask); ``work``: the per-asset work of every asset alone (normalize + sample +
+    labels, no isolation, no pieces or shards), its seconds."""
+    if kind == "compute":
+        return lambda: one_run(paths, config)
+    if kind == "pipeline":
+        def pipeline() -> float:
+            folder = tempfile.mkdtemp(prefix="lato-bench-guard-")
+            t = time.perf_counter()
+            run(paths, folder, config, progress=False)
+            seconds = time.perf_counter() - t
+            shutil.rmtree(folder)
+            return seconds
+        return pipeline
+    from pipeline.io.inputs import expand_inputs
+    from pipeline.run.normalize import normalize_asset
+    from pipeline.run.sample import sample_row_and_figures
+
+    refs = expand_inputs(paths)
+    norm = replace(config.normalize, isolate=False)
+
+    def work() -> float:
+        t = time.perf_counter()
+        for ref in refs:
+            record, mesh = normalize_asset(ref, norm)
+            if mesh is not None:
+                sample_row_and_figures(record["asset_id"], mesh.vertices, mesh.faces, mesh.center, mesh.scale,
+                                       config.sample)
+        return time.perf_counter() - t
+    return work
 
 
 def guard_cost(inputs: list[str], name: str, config: RunConfig, repeats: int) -> None:
     """The guarded and the unguarded configuration each in a process of its own (a process that used
     guarded children keeps their allocator setting), both warmed, then run in turns, so that a
     shared machine's load drifts over both alike; the median of each."""
-    ctx = mp.get_context("spawn")
     bare_config = replace(config, normalize=replace(config.normalize, isolate=False))
-    ends, procs = [], []
-    for c in (bare_config, config):
-        mine, theirs = ctx.Pipe()
-        p = ctx.Process(target=_runner, args=(theirs, inputs, c), daemon=True)
-        p.start()
-        ends.append(mine)
-        procs.append(p)
-    for end in ends:
-        end.recv()
     times: list[list[float]] = [[], []]
-    for _ in range(repeats):
-        for i, end in enumerate(ends):
-            end.send(True)
-            times[i].append(end.recv())
-    for end, p in zip(ends, procs):
-        end.send(False)
-        p.join()
+    with _Measurers([("compute", bare_config), ("compute", config)], inputs) as measurers:
+        for _ in range(repeats):
+            for i in (0, 1):
+                times[i] += measurers.times([i])
     bare, guarded = (statistics.median(t) for t in times)
     print(f"{name}: per-asset compute {guarded:.4f} s guarded, {bare:.4f} s --no-isolate: "
           f"the guard costs {100 * (guarded / bare - 1):+.1f} % (median of {repeats} runs in turns; "
@@ -147,83 +199,21 @@ def dask_walls(inputs: list[str], config: RunConfig, repeats: int) -> dict[int, 
     return {n: statistics.median(w) for n, w in walls.items()}
 
 
-def _work_loop(conn, paths: list[str], config: RunConfig) -> None:
-    """A process that runs the per-asset work of every asset (normalize + sample + labels, no isolation,
-    no pieces or shards) once per request, after a warming pass, and answers with its seconds."""
-    from pipeline.io.inputs import expand_inputs
-    from pipeline.run.normalize import normalize_asset
-    from pipeline.run.sample import sample_row_and_figures
-
-    preload()
-    warm_up()
-    refs = expand_inputs(paths)
-    norm = replace(config.normalize, isolate=False)
-
-    def once() -> float:
-        t = time.perf_counter()
-        for ref in refs:
-            record, mesh = normalize_asset(ref, norm)
-            if mesh is not None:
-                sample_row_and_figures(record["asset_id"], mesh.vertices, mesh.faces, mesh.center, mesh.scale,
-                                       config.sample)
-        return time.perf_counter() - t
-
-    once()
-    conn.send("warm")
-    while conn.recv():
-        conn.send(once())
-
-
-def _pipeline_loop(conn, paths: list[str], config: RunConfig) -> None:
-    """A process that runs the whole pipeline in-process (``lato shards --workers 0``: pieces, packing,
-    manifests; no Dask) into a fresh folder once per request, after a warming run: its seconds."""
-    preload()
-    warm_up()
-
-    def once() -> float:
-        folder = tempfile.mkdtemp(prefix="lato-bench-guard-")
-        t = time.perf_counter()
-        run(paths, folder, config, progress=False)
-        seconds = time.perf_counter() - t
-        shutil.rmtree(folder)
-        return seconds
-
-    once()
-    conn.send("warm")
-    while conn.recv():
-        conn.send(once())
-
-
-def ceiling(paths: list[str], config: RunConfig, repeats: int, loop=_work_loop) -> float:
+def ceiling(paths: list[str], config: RunConfig, repeats: int, kind: str = "work") -> float:
     """The machine's 2-process speed-up on the same work: two warmed processes, in turns one alone and
     both at once (each timing its own loop); 2 x the median alone / the median of the slower of the two."""
-    ctx = mp.get_context("spawn")
-    ends, procs = [], []
-    for _ in range(2):
-        mine, theirs = ctx.Pipe()
-        p = ctx.Process(target=loop, args=(theirs, paths, config), daemon=True)
-        p.start()
-        ends.append(mine)
-        procs.append(p)
-    for end in ends:
-        end.recv()
     alone, both = [], []
-    for _ in range(repeats):
-        ends[0].send(True)
-        alone.append(ends[0].recv())
-        for end in ends:
-            end.send(True)
-        both.append(max(end.recv() for end in ends))
-    for end, p in zip(ends, procs):
-        end.send(False)
-        p.join()
+    with _Measurers([(kind, config)] * 2, paths) as measurers:
+        for _ in range(repeats):
+            alone += measurers.times([0])
+            both.append(max(measurers.times([0, 1])))
     return 2 * statistics.median(alone) / statistics.median(both)
 
 
 def scaling(inputs: list[str], name: str, config: RunConfig, repeats: int) -> None:
     walls = dask_walls(inputs, config, repeats)
     top = ceiling(inputs, config, repeats)
-    whole = ceiling(inputs, config, repeats, _pipeline_loop)
+    whole = ceiling(inputs, config, repeats, "pipeline")
     speedup = walls[1] / walls[2]
     print(f"{name}: lato shards on 1 Dask worker {walls[1]:.2f} s, on 2 workers {walls[2]:.2f} s: {speedup:.2f}x "
           f"(medians of {repeats} in turns; shards of {config.shard_bytes >> 20} MiB)")

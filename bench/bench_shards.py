@@ -30,27 +30,26 @@ from pipeline.run.runner import RunConfig, run  # noqa: E402
 from pipeline.run.sample import SampleConfig  # noqa: E402
 
 MANIFEST = os.path.join(REPO, "manifests", "sample_corpus.jsonl")
-INPUTS = [MANIFEST]  # what every mode runs on (--synthetic N: a folder of N synthetic meshes instead)
 
 
-def runs(workers: int, config: RunConfig, repeats: int) -> list[dict]:
+def runs(inputs: list[str], workers: int, config: RunConfig, repeats: int) -> list[dict]:
     executor = DaskExecutor(n_workers=workers, worker_setup=preload)
     out = []
     try:
         # warm the workers (imports, numba kernels) on a throwaway run, as a long job would be
         warm = tempfile.mkdtemp(prefix="lato-bench-warm-")
-        run([INPUTS[0]], warm, config, executor, progress=False)
+        run(inputs, warm, config, executor, progress=False)
         shutil.rmtree(warm)
         for _ in range(repeats):
             folder = tempfile.mkdtemp(prefix="lato-bench-")
-            out.append(run([INPUTS[0]], folder, config, executor, progress=False).timing)
+            out.append(run(inputs, folder, config, executor, progress=False).timing)
             shutil.rmtree(folder)
     finally:
         executor.close()
     return out
 
 
-def breakdown(config: RunConfig) -> None:
+def breakdown(inputs: list[str], config: RunConfig) -> None:
     """Where one in-process run's time goes, in CPU seconds (independent of a shared machine's load):
     the driver/worker process (orchestration: piece and shard I/O, guard messages, hashing, bookkeeping)
     against the guarded children (the per-asset compute), and the top orchestration costs."""
@@ -60,13 +59,13 @@ def breakdown(config: RunConfig) -> None:
 
     preload()
     warm = tempfile.mkdtemp(prefix="lato-bench-warm-")
-    run([INPUTS[0]], warm, config, progress=False)
+    run(inputs, warm, config, progress=False)
     shutil.rmtree(warm)
     folder = tempfile.mkdtemp(prefix="lato-bench-")
     before = resource.getrusage(resource.RUSAGE_SELF), children_cpu_seconds()
     profile = cProfile.Profile()
     profile.enable()
-    summary = run([INPUTS[0]], folder, config, progress=False)
+    summary = run(inputs, folder, config, progress=False)
     profile.disable()
     after = resource.getrusage(resource.RUSAGE_SELF), children_cpu_seconds()
     shutil.rmtree(folder)
@@ -127,7 +126,7 @@ def machine_ceiling() -> dict:
     return out
 
 
-def timeline(config: RunConfig, workers: int = 2) -> None:
+def timeline(inputs: list[str], config: RunConfig, workers: int = 2) -> None:
     """One warmed run on ``workers`` workers with Dask's task stream recorded: per worker, busy
     seconds by task kind and idle seconds, and the run's wall time split into the span where tasks
     ran and the driver-only time before and after (where the scaling is lost)."""
@@ -139,12 +138,12 @@ def timeline(config: RunConfig, workers: int = 2) -> None:
     executor = DaskExecutor(n_workers=workers, worker_setup=preload)
     try:
         warm = tempfile.mkdtemp(prefix="lato-bench-warm-")
-        run([INPUTS[0]], warm, config, executor, progress=False)
+        run(inputs, warm, config, executor, progress=False)
         shutil.rmtree(warm)
         folder = tempfile.mkdtemp(prefix="lato-bench-")
         with get_task_stream(executor.client) as stream:
             t0 = time.time()
-            summary = run([INPUTS[0]], folder, config, executor, progress=False)
+            summary = run(inputs, folder, config, executor, progress=False)
             t1 = time.time()
         shutil.rmtree(folder)
     finally:
@@ -187,27 +186,29 @@ def main() -> None:
     args = parser.parse_args()
     config = RunConfig(normalize=NormalizeConfig(), sample=SampleConfig(n_points=args.points),
                        shard_bytes=args.shard_mib << 20)
+    inputs = [MANIFEST]  # what every mode runs on
     if args.synthetic:
         from bench_guard import synthetic_corpus
 
         folder = tempfile.mkdtemp(prefix="lato-bench-synthetic-")
         synthetic_corpus(folder, args.synthetic)
-        INPUTS[0] = folder
+        inputs = [folder]
     if args.breakdown:
-        breakdown(config)
+        breakdown(inputs, config)
         return
     if args.timeline:
-        timeline(config, args.timeline)
+        timeline(inputs, config, args.timeline)
         return
     load_before = os.getloadavg()
     ceiling_before = machine_ceiling()
     median = {}
     for rnd in range(2):  # 1, 2, 1, 2 workers: drifts in the machine's load hit both alike
         for workers in (1, 2):
-            median.setdefault(workers, []).extend(runs(workers, config, (args.repeats + 1 - rnd) // 2))
+            median.setdefault(workers, []).extend(runs(inputs, workers, config, (args.repeats + 1 - rnd) // 2))
     load_after = os.getloadavg()
     ceiling_after = machine_ceiling()
-    print(f"bundled corpus, K = {args.points}, median of {args.repeats} runs per worker count, cores on machine: "
+    corpus = f"{args.synthetic} synthetic meshes" if args.synthetic else "bundled corpus"
+    print(f"{corpus}, K = {args.points}, median of {args.repeats} runs per worker count, cores on machine: "
           f"{os.cpu_count()}, load average before {load_before[0]:.2f} after {load_after[0]:.2f}")
     print(f"{'workers':>7s} {'wall s':>8s} {'assets/s':>9s} {'assets/s/core':>14s} {'compute s/asset':>16s}  "
           "every run (s)")

@@ -473,6 +473,42 @@ def test_credential_headers_and_signed_urls_are_masked(tmp_path, capsys):
         assert SECRET not in str(refused.value)
 
 
+class _Folder:
+    """A run's output, on a local folder or under ``prefix/`` of the test bucket: list, read, write, delete."""
+
+    PIECES = ("_work/normalize-*/pieces/*.parquet", "_work/sample-*/pieces/*.parquet")
+
+    def __init__(self, where, out, endpoint, prefix):
+        self.where, self.out, self.endpoint, self.prefix = where, out, endpoint, prefix
+        self.client = _client(endpoint)
+
+    def files(self) -> dict[str, bytes]:
+        return _local_files(self.out) if self.where == "local" else _keys(self.endpoint, self.prefix)
+
+    def write(self, rel, data: bytes) -> None:
+        if self.where == "local":
+            (self.out / rel).write_bytes(data)
+        else:
+            self.client.put_object(Bucket=BUCKET, Key=f"{self.prefix}/{rel}", Body=data)
+
+    def delete(self, rel) -> None:
+        if self.where == "local":
+            (self.out / rel).unlink()
+        else:
+            self.client.delete_object(Bucket=BUCKET, Key=f"{self.prefix}/{rel}")
+
+    def first_pieces(self) -> list[str]:
+        """The first committed piece of each stage."""
+        files = self.files()
+        return [sorted(k for k in files if fnmatch.fnmatch(k, pattern))[0] for pattern in self.PIECES]
+
+    def delete_packed(self) -> None:
+        """Every packed file, so that the next run packs from the pieces again."""
+        for k in list(self.files()):
+            if k.startswith(("shards/", "meshes/")):
+                self.delete(k)
+
+
 @pytest.mark.parametrize("damage", ["torn", "flipped"])
 @pytest.mark.parametrize("where", ["local", "s3"])
 def test_a_committed_piece_that_is_corrupt_is_done_again(endpoint, local_run, tmp_path, where, damage, capsys):
@@ -482,18 +518,7 @@ def test_a_committed_piece_that_is_corrupt_is_done_again(endpoint, local_run, tm
     out = tmp_path / "out" if where == "local" else f"s3://{BUCKET}/corrupt-{damage}"
     options = _cli_options(endpoint) if where == "s3" else []
     assert main(_shards_args(out, *options)) == 0
-    client = _client(endpoint)
-    prefix = f"corrupt-{damage}"
-
-    def keys():
-        return _local_files(out) if where == "local" else _keys(endpoint, prefix)
-
-    def rewrite(rel, change):
-        if where == "local":
-            (out / rel).write_bytes(change((out / rel).read_bytes()))
-        else:
-            body = client.get_object(Bucket=BUCKET, Key=f"{prefix}/{rel}")["Body"].read()
-            client.put_object(Bucket=BUCKET, Key=f"{prefix}/{rel}", Body=change(body))
+    folder = _Folder(where, out, endpoint, f"corrupt-{damage}")
 
     def torn(data):
         return data[:len(data) // 2]
@@ -502,22 +527,17 @@ def test_a_committed_piece_that_is_corrupt_is_done_again(endpoint, local_run, tm
         mid = len(data) // 2
         return data[:mid] + bytes(b ^ 0xFF for b in data[mid:mid + 16]) + data[mid + 16:]
 
-    damaged = []
-    for pattern in ("_work/normalize-*/pieces/*.parquet", "_work/sample-*/pieces/*.parquet"):
-        damaged.append(sorted(k for k in keys() if fnmatch.fnmatch(k, pattern))[0])
-        rewrite(damaged[-1], torn if damage == "torn" else flipped)
-    for k in list(keys()):  # packing must read the pieces back
-        if k.startswith(("shards/", "meshes/")):
-            if where == "local":
-                (out / k).unlink()
-            else:
-                client.delete_object(Bucket=BUCKET, Key=f"{prefix}/{k}")
+    damaged = folder.first_pieces()
+    files = folder.files()
+    for rel in damaged:
+        folder.write(rel, (torn if damage == "torn" else flipped)(files[rel]))
+    folder.delete_packed()  # packing must read the pieces back
     capsys.readouterr()
     assert main(_shards_args(out, *options)) == 0
     err = capsys.readouterr().err
     for rel in damaged:
         assert f"{rel.split('/', 1)[1]} cannot be read" in err and "removed: its assets are done again" in err, err
-    assert _data(keys()) == _data(_local_files(local_run))
+    assert _data(folder.files()) == _data(_local_files(local_run))
     assert main(["verify", str(out), *options]) == 0
 
 
@@ -551,22 +571,10 @@ def test_a_committed_piece_that_is_gone_is_done_again(endpoint, local_run, tmp_p
     out = tmp_path / "out" if where == "local" else f"s3://{BUCKET}/lost"
     options = _cli_options(endpoint) if where == "s3" else []
     assert main(_shards_args(out, *options)) == 0
-    client = _client(endpoint)
-
-    def delete(rel):
-        if where == "local":
-            (out / rel).unlink()
-        else:
-            client.delete_object(Bucket=BUCKET, Key=f"lost/{rel}")
-
-    for pattern in ("_work/normalize-*/pieces/*.parquet", "_work/sample-*/pieces/*.parquet"):
-        found = [k for k in (_local_files(out) if where == "local" else _keys(endpoint, "lost"))
-                 if fnmatch.fnmatch(k, pattern)]
-        delete(sorted(found)[0])
-    for k in list(_local_files(out) if where == "local" else _keys(endpoint, "lost")):
-        if k.startswith(("shards/", "meshes/")):
-            delete(k)
+    folder = _Folder(where, out, endpoint, "lost")
+    for rel in folder.first_pieces():
+        folder.delete(rel)
+    folder.delete_packed()
     assert main(_shards_args(out, *options)) == 0
-    files = _local_files(out) if where == "local" else _keys(endpoint, "lost")
-    assert _data(files) == _data(_local_files(local_run))
+    assert _data(folder.files()) == _data(_local_files(local_run))
     assert main(["verify", str(out), *options]) == 0
