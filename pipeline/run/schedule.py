@@ -122,6 +122,7 @@ def normalize_then_sample(executor, table: InputTable, first: np.ndarray, banned
     fresh: dict[int, LogEntry] = {}  # row -> its entry committed by this run, until decided
     state = {"prefix": 0}
     seen_ids, seen_geometry, sampled = set(), set(), set()
+    alone: set[str] = set()  # assets whose batch killed its worker: sampled one per task
 
     def known(i: int) -> tuple:
         row = int(first[i])
@@ -165,7 +166,13 @@ def normalize_then_sample(executor, table: InputTable, first: np.ndarray, banned
         if not jobs:
             return None
         kind, batch = jobs.popleft()
-        return kind, table.refs(batch) if isinstance(batch, np.ndarray) else batch
+        if kind == "normalize":
+            return kind, table.refs(batch) if isinstance(batch, np.ndarray) else batch
+        batch = list(batch)  # the assets ready to sample now, up to a batch: one task, one piece for them
+        while batch[0][0] not in alone and len(batch) < size and jobs and jobs[0][0] == "sample" \
+                and jobs[0][1][0][0] not in alone:
+            batch += jobs.popleft()[1]
+        return kind, batch
 
     total = len(todo)
     with tqdm(total=total, desc="normalize + sample", unit="task", dynamic_ncols=True, disable=not progress) as bar:
@@ -175,8 +182,10 @@ def normalize_then_sample(executor, table: InputTable, first: np.ndarray, banned
             stage = norm_stage if kind == "normalize" else sample_stage
             if not isinstance(result, TaskDied):
                 entries_done = result
-            elif len(batch) > 1:
+            elif len(batch) > 1:  # each again alone, so that only the one that kills workers fails
                 jobs.extend((kind, [item]) for item in batch)
+                if kind == "sample":
+                    alone.update(aid for aid, _ in batch)
                 continue
             elif kind == "normalize":
                 entries_done = [LogEntry(batch[0].work_key, tasks.died_record(batch[0], result.reason),

@@ -197,3 +197,44 @@ def test_the_dataset_does_not_depend_on_how_the_work_was_batched(tmp_path, monke
     assert main(["shards", *files, "--out", str(tmp_path / "all"), *args]) == 0
     for name in ("manifest.json", "meshes/meshes-00000.parquet", "shards/shard-00000.parquet"):
         assert (tmp_path / "one" / name).read_bytes() == (tmp_path / "all" / name).read_bytes(), name
+
+
+def test_a_sample_batch_that_kills_its_worker_fails_only_the_asset_that_does(tmp_path, monkeypatch):
+    # ready assets are sampled several per task; a task that dies is split, and its assets then run
+    # one per task (never batched again), so only the killer fails and the run ends
+    from pipeline.errors import AssetStatus
+    from pipeline.run import schedule
+    from pipeline.run.executors import LocalExecutor, TaskDied
+    from pipeline.run.normalize import NormalizeConfig
+    from pipeline.run.runner import RunConfig, run
+    from pipeline.run.sample import SampleConfig
+
+    class Killer(LocalExecutor):
+        """A sample task holding the victim (the second asset of the first sample task) reports a dead worker."""
+
+        victim, samples = None, []
+
+        def map_dynamic(self, fn, next_item, *args, key=str):
+            while (job := next_item()) is not None:
+                if job[0] == "sample":
+                    self.samples.append([aid for aid, _ in job[1]])
+                    self.victim = self.victim or job[1][1][0]
+                    if self.victim in self.samples[-1]:
+                        yield job, TaskDied("worker process died while processing it, 4 times in a row (KilledWorker)")
+                        continue
+                yield job, fn(job, *args)
+
+    monkeypatch.setattr(schedule, "batch_size", lambda n_items, n_workers: 3)
+    files = [str(SAMPLE_CORPUS / p) for p in ("glb/bevy_Fox.glb", "stl/trimesh_soup.stl",
+                                               "obj/trimesh_negative_indices.obj", "off/trimesh_1002_tray_bottom.off")]
+    executor = Killer()
+    run(files, str(tmp_path / "out"), RunConfig(normalize=NormalizeConfig(), sample=SampleConfig(n_points=2000)),
+        executor, progress=False)
+    assets = {r["asset_id"]: r for r in _assets(tmp_path / "out")}
+    assert len(executor.samples[0]) == 3  # batched while ready together
+    again = [s for s in executor.samples[1:] if set(s) & set(executor.samples[0])]
+    assert again == [[aid] for aid in executor.samples[0]]  # then each alone
+    killed = assets[executor.victim]
+    assert killed["status"] == AssetStatus.FAILED and "sample stage: worker process died" in killed["reason"]
+    assert all(r["status"] == AssetStatus.OK for aid, r in assets.items() if aid != executor.victim)
+    assert len(assets) == 4 and sum(map(len, executor.samples)) == 3 + 3 + 1
