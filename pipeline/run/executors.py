@@ -90,12 +90,14 @@ class DaskExecutor:
                  worker_setup: Callable[[], None] | None = None):
         from distributed import Client, LocalCluster
 
-        self.cluster = None
+        self.cluster = self._quiet = None
         if scheduler:
             self.client = Client(scheduler, timeout="30s")
         else:
             for name in _THREAD_ENV:
                 os.environ.setdefault(name, "1")
+            self._quiet = quiet_monitoring()
+            self._quiet.__enter__()
             self.cluster = LocalCluster(n_workers=n_workers or os.cpu_count() or 1, threads_per_worker=1,
                                         processes=True, host="127.0.0.1", dashboard_address=dashboard_address(),
                                         silence_logs=logging.ERROR)
@@ -188,6 +190,38 @@ class DaskExecutor:
         self.client.close()
         if self.cluster is not None:
             self.cluster.close()
+        if self._quiet is not None:
+            self._quiet.__exit__(None, None, None)
+            self._quiet = None
+
+
+# What Dask's background monitoring takes from a run at its default rates (a stack sampler every 10 ms
+# in each worker for the dashboard's profile, an event-loop tick every 20 ms in every server, psutil
+# polls of the system every 500 ms and of each worker's memory every 100 ms): on an idle 2-worker
+# LocalCluster, 14 % of one core; the rates a LocalCluster of this project runs with instead.
+QUIET_MONITORING = {"distributed.worker.profile.enabled": False, "distributed.admin.tick.interval": "500ms",
+                    "distributed.admin.system-monitor.interval": "2s",
+                    "distributed.worker.memory.monitor-interval": "500ms"}
+
+
+def quiet_monitoring():
+    """``dask.config.set`` of ``QUIET_MONITORING`` for the keys the user's Dask config (its YAML files
+    and ``DASK_*`` variables) leaves unset: what the user sets wins."""
+    import dask
+
+    user = dask.config.collect()
+    return dask.config.set({key: value for key, value in QUIET_MONITORING.items() if not _has_key(user, key)})
+
+
+def _has_key(config: dict, key: str) -> bool:
+    for part in key.split("."):
+        if not isinstance(config, dict):
+            return False
+        match = [k for k in config if k.replace("_", "-") == part]
+        if not match:
+            return False
+        config = config[match[0]]
+    return True
 
 
 def _setup_plugin(setup: Callable[[], None]):

@@ -66,6 +66,40 @@ def test_a_local_cluster_listens_on_loopback_only(monkeypatch):
     assert dashboard_address() == ":8787"
 
 
+def _monitoring(dask) -> dict:
+    from pipeline.run.executors import QUIET_MONITORING
+
+    return {key: dask.config.get(key) for key in QUIET_MONITORING}
+
+
+def test_a_local_cluster_runs_dasks_monitoring_at_quiet_rates_unless_the_user_sets_them(monkeypatch):
+    """Dask's profiler, tick and system polls at the project's rates in the scheduler's process and in
+    every worker while the cluster runs; a rate the user's Dask config sets is kept; Dask's own
+    defaults come back when the cluster closes."""
+    import dask
+    import distributed  # noqa: F401  (its defaults)
+
+    from pipeline.run.executors import QUIET_MONITORING, DaskExecutor
+
+    monkeypatch.setenv("DASK_DISTRIBUTED__ADMIN__TICK__INTERVAL", "30ms")  # the user's, as Dask reads it
+    dask.config.refresh()
+    try:
+        defaults = _monitoring(dask)
+        assert defaults["distributed.admin.tick.interval"] == "30ms"
+        assert defaults["distributed.worker.profile.enabled"] is True
+        ex = DaskExecutor(n_workers=1)
+        try:
+            want = {**QUIET_MONITORING, "distributed.admin.tick.interval": "30ms"}
+            assert _monitoring(dask) == want
+            assert list(ex.client.run(_monitoring, dask).values()) == [want]
+        finally:
+            ex.close()
+        assert _monitoring(dask) == defaults
+    finally:
+        monkeypatch.delenv("DASK_DISTRIBUTED__ADMIN__TICK__INTERVAL")
+        dask.config.refresh()
+
+
 def _wait_for_records(out: Path, stage: str, n: int, proc, timeout=120):
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
