@@ -1,7 +1,7 @@
 """What the per-asset guard costs, and how close 2 Dask workers come to what this machine gives two
 processes.
 
-    .venv/bin/python bench/bench_guard.py [--meshes DIR] [--synthetic N] [--repeats R] [--skip-scaling]
+    .venv/bin/python bench/bench_guard.py [--meshes DIR] [--synthetic N] [--repeats R] [--skip-scaling | --skip-guard-cost]
 
 1. **Guard cost.** In-process runs (``lato shards --workers 0``: no Dask), guarded and with
    ``--no-isolate``, over the bundled corpus, the N synthetic meshes below and ``--meshes DIR`` (any
@@ -229,20 +229,23 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--points", type=int, default=None, help="VDF points per asset (default: the run's default)")
     ap.add_argument("--skip-scaling", action="store_true")
+    ap.add_argument("--skip-guard-cost", action="store_true", help="the scaling only")
     args = ap.parse_args()
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     sample = SampleConfig() if args.points is None else SampleConfig(n_points=args.points)
     config = RunConfig(normalize=NormalizeConfig(), sample=sample)
     preload()
     warm_up()
-    guard_cost([MANIFEST], "bundled corpus", config, args.repeats)
-    if args.meshes:
+    if not args.skip_guard_cost:
+        guard_cost([MANIFEST], "bundled corpus", config, args.repeats)
+    if args.meshes and not args.skip_guard_cost:
         guard_cost([args.meshes], args.meshes, config, args.repeats)
     folder = tempfile.mkdtemp(prefix="lato-bench-synthetic-")
     try:
         synthetic_corpus(folder, args.synthetic)
         name = f"{args.synthetic} synthetic meshes"
-        guard_cost([folder], name, config, args.repeats)
+        if not args.skip_guard_cost:
+            guard_cost([folder], name, config, args.repeats)
         if not args.skip_scaling:  # shards of 64 MiB: several files, packed in parallel as on a large run
             scaling([args.meshes or folder], args.meshes or name, replace(config, shard_bytes=64 << 20),
                     args.repeats)
