@@ -78,7 +78,29 @@ def url_fs(url: str, storage_options: dict | None):
     fs, path = url_to_fs(url, **fs_options(url, storage_options))
     if type(fs).__module__.startswith("s3fs") and getattr(fs, "retries", 0) > S3_CALL_TRIES:
         fs.retries = S3_CALL_TRIES
+    loop = fs.__dict__.get("_loop") or (fs.loop if getattr(fs, "async_impl", False) else None)
+    if loop is not None and loop.get_exception_handler() is not _orphaned_request_error:
+        loop.set_exception_handler(_orphaned_request_error)
     return fs, path
+
+
+def _orphaned_request_error(loop, context: dict) -> None:
+    """fsspec's event loop's exception handler. aiohttp leaves the task that sends a request's body
+    unawaited when the connection drops under it (a store cut mid-request), and asyncio then logs
+    'Task exception was never retrieved' with a traceback, although the request itself failed and
+    was reported. Those connection errors are dropped; anything else goes to asyncio's handler."""
+    exc = context.get("exception")
+    if "never retrieved" in str(context.get("message", "")) and isinstance(exc, (OSError, _client_connection_error())):
+        return
+    loop.default_exception_handler(context)
+
+
+def _client_connection_error() -> type:
+    try:
+        from aiohttp import ClientConnectionError
+    except ImportError:
+        return OSError
+    return ClientConnectionError
 
 
 # the options of S3 (s3fs / botocore): never handed to another protocol's filesystem, so a manifest

@@ -53,6 +53,34 @@ def test_a_misspelt_storage_option_is_refused_in_one_line(unreachable, tmp_path)
     assert "a storage option is not one the store takes" in err and "anonn" in err, err
 
 
+def test_a_request_cut_under_its_body_leaves_no_orphaned_task_traceback(caplog):
+    """aiohttp's task that sends a request's body, left unawaited when the connection drops under it,
+    is not logged as 'Task exception was never retrieved' with a traceback (the request's own failure
+    is what the run reports); any other error on fsspec's loop still is."""
+    import asyncio
+    import gc
+
+    from aiohttp import ClientConnectionResetError
+
+    from pipeline.format.storage import url_fs
+
+    fs, _ = url_fs("s3://bucket/run", {"anon": True})
+
+    async def fail(exc):
+        raise exc
+
+    async def orphan(exc):
+        asyncio.ensure_future(fail(exc))  # nobody awaits it
+        await asyncio.sleep(0.05)
+        gc.collect()  # the finished task is dropped: asyncio reports what it raised
+
+    for exc in (ClientConnectionResetError("Cannot write to closing transport"), ValueError("not the connection")):
+        asyncio.run_coroutine_threadsafe(orphan(exc), fs.loop).result(timeout=10)
+    logged = [r for r in caplog.records if r.name == "asyncio"]
+    assert [str(r.exc_info[1]) for r in logged] == ["not the connection"]
+    assert "never retrieved" in logged[0].getMessage()
+
+
 @pytest.mark.slow
 def test_a_store_that_goes_away_for_20_s_mid_run_ends_cleanly_and_the_rerun_matches(s3_endpoint, tmp_path):
     """The store is cut (connections dropped, new ones refused) once the run has committed work, and
