@@ -15,7 +15,9 @@ processes.
    parallel as on a large run), against the machine's ceiling: the same per-asset work (normalize +
    sample + labels, no pipeline orchestration) in one process alone and in two independent
    processes at once, each timing its own loop after warming. Each measurement takes turns with its
-   counterpart, medians of R. Printed: the 2-worker speed-up, the ceiling and their ratio.
+   counterpart, medians of R. Printed: the 2-worker speed-up, the ceiling and their ratio; before
+   them, the CPU an idle 2-worker LocalCluster takes with Dask's default monitoring rates and with
+   the project's (``pipeline.run.executors.QUIET_MONITORING``).
 
 Figures depend on the machine's load (a shared CPU): the load average is printed with them.
 """
@@ -210,6 +212,36 @@ def ceiling(paths: list[str], config: RunConfig, repeats: int, kind: str = "work
     return 2 * statistics.median(alone) / statistics.median(both)
 
 
+def idle_monitoring(seconds: float = 10.0) -> None:
+    """The CPU an idle 2-worker LocalCluster takes (this process: scheduler, nannies, client; and the
+    worker processes), with Dask's default monitoring rates and with the project's
+    (``executors.QUIET_MONITORING``): the background share of every run."""
+    import psutil
+
+    from pipeline.run import executors
+
+    def cpu() -> float:
+        procs = [psutil.Process(), *psutil.Process().children(recursive=True)]
+        return sum(sum(p.cpu_times()[:2]) for p in procs)
+
+    quiet, share = executors.QUIET_MONITORING, {}
+    for name, rates in (("Dask's default", {}), ("the project's", quiet)):
+        executors.QUIET_MONITORING = rates
+        try:
+            executor = DaskExecutor(n_workers=2, worker_setup=preload)
+        finally:
+            executors.QUIET_MONITORING = quiet
+        try:
+            time.sleep(3)  # started
+            before = cpu()
+            time.sleep(seconds)
+            share[name] = (cpu() - before) / seconds
+        finally:
+            executor.close()
+    print("an idle 2-worker LocalCluster's background CPU: " +
+          ", ".join(f"{100 * v:.1f} % of one core with {k} monitoring rates" for k, v in share.items()))
+
+
 def scaling(inputs: list[str], name: str, config: RunConfig, repeats: int) -> None:
     walls = dask_walls(inputs, config, repeats)
     top = ceiling(inputs, config, repeats)
@@ -247,6 +279,7 @@ def main() -> None:
         if not args.skip_guard_cost:
             guard_cost([folder], name, config, args.repeats)
         if not args.skip_scaling:  # shards of 64 MiB: several files, packed in parallel as on a large run
+            idle_monitoring()
             scaling([args.meshes or folder], args.meshes or name, replace(config, shard_bytes=64 << 20),
                     args.repeats)
     finally:
