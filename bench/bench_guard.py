@@ -1,7 +1,8 @@
 """What the per-asset guard costs, and how close 2 Dask workers come to what this machine gives two
 processes.
 
-    .venv/bin/python bench/bench_guard.py [--meshes DIR] [--synthetic N] [--repeats R] [--skip-scaling | --skip-guard-cost]
+    .venv/bin/python bench/bench_guard.py [--meshes DIR] [--synthetic N] [--repeats R]
+        [--skip-scaling | --skip-guard-cost]
 
 1. **Guard cost.** In-process runs (``lato shards --workers 0``: no Dask), guarded and with
    ``--no-isolate``, over the bundled corpus, the N synthetic meshes below and ``--meshes DIR`` (any
