@@ -78,10 +78,16 @@ def url_fs(url: str, storage_options: dict | None):
     fs, path = url_to_fs(url, **fs_options(url, storage_options))
     if type(fs).__module__.startswith("s3fs") and getattr(fs, "retries", 0) > S3_CALL_TRIES:
         fs.retries = S3_CALL_TRIES
+    quiet_orphaned_requests(fs)
+    return fs, path
+
+
+def quiet_orphaned_requests(fs) -> None:
+    """Install :func:`_orphaned_request_error` on the event loop of ``fs`` (an async fsspec filesystem;
+    others have none): in every process that uses a store, also one whose store arrived pickled."""
     loop = fs.__dict__.get("_loop") or (fs.loop if getattr(fs, "async_impl", False) else None)
     if loop is not None and loop.get_exception_handler() is not _orphaned_request_error:
         loop.set_exception_handler(_orphaned_request_error)
-    return fs, path
 
 
 def _orphaned_request_error(loop, context: dict) -> None:
@@ -442,6 +448,10 @@ class FsspecStore(Store):
         self.url = mask_url(url).rstrip("/")
         protocols = self.fs.protocol if isinstance(self.fs.protocol, (tuple, list)) else (self.fs.protocol,)
         self.atomic_put = any(p in _ATOMIC_PUT for p in protocols)
+
+    def __setstate__(self, state: dict) -> None:  # a task's store, on a worker
+        self.__dict__.update(state)
+        quiet_orphaned_requests(self.fs)
 
     def __repr__(self) -> str:
         return f"FsspecStore({self.url!r})"

@@ -102,8 +102,8 @@ class DaskExecutor:
                                         processes=True, host="127.0.0.1", dashboard_address=dashboard_address(),
                                         silence_logs=logging.ERROR)
             self.client = Client(self.cluster)
-        if worker_setup is not None:
-            self._register(_setup_plugin(worker_setup))
+        if worker_setup is not None or self.cluster is not None:
+            self._register(_setup_plugin(worker_setup, local=self.cluster is not None))
         self.n_workers = max(1, len(self.client.scheduler_info().get("workers", {})))
         self.dashboard = self.client.dashboard_link
         self.window = window_per_worker
@@ -224,8 +224,10 @@ def _has_key(config: dict, key: str) -> bool:
     return True
 
 
-def _setup_plugin(setup: Callable[[], None]):
-    """A WorkerPlugin that calls ``setup()`` in the worker process's main thread.
+def _setup_plugin(setup: Callable[[], None] | None, local: bool = False):
+    """A WorkerPlugin that calls ``setup()`` (when given) in the worker process's main thread; with
+    ``local`` (a LocalCluster's workers, whose log is the driver's stderr) it also drops the worker's
+    'Compute Failed' log of a task that raised (``_DropComputeFailed``).
 
     Tasks run in the worker's executor thread. Setup code that must own thread-bound state should
     run here instead: for example whichever thread first imports pymeshlab owns the Qt objects its
@@ -240,9 +242,23 @@ def _setup_plugin(setup: Callable[[], None]):
         name = "lato-worker-setup"
 
         def setup(self, worker) -> None:
-            setup()
+            if local:
+                log = logging.getLogger("distributed.worker")
+                if not any(isinstance(f, _DropComputeFailed) for f in log.filters):
+                    log.addFilter(_DropComputeFailed())
+            if setup is not None:
+                setup()
 
     return Setup()
+
+
+class _DropComputeFailed(logging.Filter):
+    """A task's exception reaches the driver, which reports it (one line for a store or a disk that
+    failed, the traceback for anything else): the worker's multi-line 'Compute Failed' log of it, on
+    the same terminal, is dropped."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not str(record.msg).startswith("Compute Failed")
 
 
 def _outcome(fut):

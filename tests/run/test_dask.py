@@ -100,6 +100,27 @@ def test_a_local_cluster_runs_dasks_monitoring_at_quiet_rates_unless_the_user_se
         dask.config.refresh()
 
 
+def _fail(item):
+    raise ValueError(f"task {item} failed")
+
+
+def test_a_local_clusters_workers_leave_a_failed_task_to_the_driver_to_report(capfd):
+    """A task's exception reaches the driver (which prints one line for a store or a disk that failed,
+    the traceback for anything else); the LocalCluster's workers, whose log is the same terminal, do
+    not print Dask's multi-line 'Compute Failed' report of it."""
+    from pipeline.run.executors import DaskExecutor
+
+    ex = DaskExecutor(n_workers=1)
+    try:
+        with pytest.raises(ValueError, match="task 1 failed"):
+            list(ex.map_unordered(_fail, [1]))
+        time.sleep(0.5)  # the worker's log, had it written one
+    finally:
+        ex.close()
+    err = capfd.readouterr().err
+    assert "Compute Failed" not in err and "task 1 failed" not in err, err
+
+
 def _wait_for_records(out: Path, stage: str, n: int, proc, timeout=120):
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:

@@ -81,11 +81,32 @@ def test_a_request_cut_under_its_body_leaves_no_orphaned_task_traceback(caplog):
     assert "never retrieved" in logged[0].getMessage()
 
 
+def _handler_after_unpickling(blob: bytes) -> str:
+    import pickle
+
+    store = pickle.loads(blob)
+    return getattr(store.fs.loop.get_exception_handler(), "__name__", "none")
+
+
+def test_a_store_that_arrives_pickled_on_a_worker_has_the_same_handler():
+    """A task's store reaches a worker process pickled: its filesystem's loop there takes the handler too."""
+    import multiprocessing as mp
+    import pickle
+
+    from pipeline.format.storage import FsspecStore
+
+    blob = pickle.dumps(FsspecStore("s3://bucket/run", {"anon": True}))
+    with mp.get_context("spawn").Pool(1) as pool:
+        assert pool.apply(_handler_after_unpickling, (blob,)) == "_orphaned_request_error"
+
+
 @pytest.mark.slow
-def test_a_store_that_goes_away_for_20_s_mid_run_ends_cleanly_and_the_rerun_matches(s3_endpoint, tmp_path):
+@pytest.mark.parametrize("workers", ["0", "2"])
+def test_a_store_that_goes_away_for_20_s_mid_run_ends_cleanly_and_the_rerun_matches(s3_endpoint, tmp_path, workers):
     """The store is cut (connections dropped, new ones refused) once the run has committed work, and
-    restored 20 s later: the run either rides it out or ends with exit 2 and one line (the lock released
-    or reported as left); run again, it ends ok with the files of an uninterrupted run."""
+    restored 20 s later (in process, and on a 2-worker LocalCluster whose workers write the pieces):
+    the run either rides it out or ends with exit 2 and one line (the lock released or reported as
+    left); run again, it ends ok with the files of an uninterrupted run."""
     import hashlib
 
     from s3_fixtures import CuttableProxy, make_bucket, s3_client, s3_options
@@ -93,16 +114,17 @@ def test_a_store_that_goes_away_for_20_s_mid_run_ends_cleanly_and_the_rerun_matc
     host, port = s3_endpoint.removeprefix("http://").split(":")
     proxy = CuttableProxy((host, int(port)))
     client = s3_client(s3_endpoint)
-    make_bucket(client, "cut")
+    bucket = f"cut-{workers}-workers"
+    make_bucket(client, bucket)
     options = tmp_path / "s3.json"
     options.write_text(json.dumps(s3_options(proxy.url)))
     manifest = str(SAMPLE_CORPUS.parent / "sample_corpus.jsonl")
-    command = [*LATO, "shards", manifest, "--out", "s3://cut/run", "--workers", "0", "--points", "65536",
+    command = [*LATO, "shards", manifest, "--out", f"s3://{bucket}/run", "--workers", workers, "--points", "65536",
                "--quiet", "--max-failed", "3", "--storage-options", str(options)]
     proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and proc.poll() is None:  # until the first piece is committed
-        listed = client.list_objects_v2(Bucket="cut", Prefix="run/_work/").get("Contents", [])
+        listed = client.list_objects_v2(Bucket=bucket, Prefix="run/_work/").get("Contents", [])
         if any("/pieces/" in o["Key"] for o in listed):
             break
         time.sleep(0.05)
@@ -123,11 +145,11 @@ def test_a_store_that_goes_away_for_20_s_mid_run_ends_cleanly_and_the_rerun_matc
     assert res.returncode == 0, res.stderr[-2000:]
 
     def digest(key):
-        return hashlib.sha256(client.get_object(Bucket="cut", Key=key)["Body"].read()).hexdigest()
+        return hashlib.sha256(client.get_object(Bucket=bucket, Key=key)["Body"].read()).hexdigest()
 
-    shards = sorted(o["Key"] for o in client.list_objects_v2(Bucket="cut", Prefix="run/shards/")["Contents"])
+    shards = sorted(o["Key"] for o in client.list_objects_v2(Bucket=bucket, Prefix="run/shards/")["Contents"])
     local = sorted((clean / "shards").iterdir())
     assert [k.rsplit("/", 1)[1] for k in shards] == [p.name for p in local]
     assert [digest(k) for k in shards] == [hashlib.sha256(p.read_bytes()).hexdigest() for p in local]
-    listed = client.list_objects_v2(Bucket="cut", Prefix="run/").get("Contents", [])
+    listed = client.list_objects_v2(Bucket=bucket, Prefix="run/").get("Contents", [])
     assert not any(o["Key"].endswith(".lato-lock") for o in listed)
