@@ -98,10 +98,16 @@ class DaskExecutor:
                 os.environ.setdefault(name, "1")
             self._quiet = quiet_monitoring()
             self._quiet.__enter__()
-            self.cluster = LocalCluster(n_workers=n_workers or os.cpu_count() or 1, threads_per_worker=1,
-                                        processes=True, host="127.0.0.1", dashboard_address=dashboard_address(),
-                                        silence_logs=logging.ERROR)
-            self.client = Client(self.cluster)
+            try:
+                self.cluster = LocalCluster(n_workers=n_workers or os.cpu_count() or 1, threads_per_worker=1,
+                                            processes=True, host="127.0.0.1", dashboard_address=dashboard_address(),
+                                            silence_logs=logging.ERROR)
+                self.client = Client(self.cluster)
+            except BaseException:
+                if self.cluster is not None:
+                    self.cluster.close()
+                self._quiet.__exit__(None, None, None)
+                raise
         if worker_setup is not None or self.cluster is not None:
             self._register(_setup_plugin(worker_setup, local=self.cluster is not None))
         self.n_workers = max(1, len(self.client.scheduler_info().get("workers", {})))
@@ -197,8 +203,9 @@ class DaskExecutor:
 
 # What Dask's background monitoring takes from a run at its default rates (a stack sampler every 10 ms
 # in each worker for the dashboard's profile, an event-loop tick every 20 ms in every server, psutil
-# polls of the system every 500 ms and of each worker's memory every 100 ms): on an idle 2-worker
-# LocalCluster, 14 % of one core; the rates a LocalCluster of this project runs with instead.
+# polls of the system every 500 ms and of each worker's memory every 100 ms): about 15 % of one core
+# on an idle 2-worker LocalCluster (bench/bench_guard.py prints it); the rates a LocalCluster of this
+# project runs with instead.
 QUIET_MONITORING = {"distributed.worker.profile.enabled": False, "distributed.admin.tick.interval": "500ms",
                     "distributed.admin.system-monitor.interval": "2s",
                     "distributed.worker.memory.monitor-interval": "500ms"}
