@@ -216,19 +216,9 @@ def quiet_monitoring():
     and ``DASK_*`` variables) leaves unset: what the user sets wins."""
     import dask
 
-    user = dask.config.collect()
-    return dask.config.set({key: value for key, value in QUIET_MONITORING.items() if not _has_key(user, key)})
-
-
-def _has_key(config: dict, key: str) -> bool:
-    for part in key.split("."):
-        if not isinstance(config, dict):
-            return False
-        match = [k for k in config if k.replace("_", "-") == part]
-        if not match:
-            return False
-        config = config[match[0]]
-    return True
+    user, unset = dask.config.collect(), object()
+    return dask.config.set({key: value for key, value in QUIET_MONITORING.items()
+                            if dask.config.get(key, unset, config=user) is unset})
 
 
 def _setup_plugin(setup: Callable[[], None] | None, local: bool = False):
