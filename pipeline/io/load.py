@@ -114,10 +114,19 @@ def _is_text(head: bytes) -> bool:
     return b"\x00" not in head
 
 
+_GIT_LFS_POINTER = b"version https://git-lfs.github.com/spec/"
+
+
 def describe_non_mesh(head: bytes) -> str:
     for magic, what in _NOT_MESH_MAGIC.items():
         if head.startswith(magic):
             return what
+    text = head.lstrip().removeprefix(b"\xef\xbb\xbf").lstrip()
+    if text.startswith(_GIT_LFS_POINTER):
+        return ("a Git LFS pointer, not the file it stands for (the repository's LFS objects were not "
+                "fetched: `git lfs pull` in the repository)")
+    if re.match(rb"(?i)<(!doctype\s+html|html[\s>])", text):
+        return "an HTML page (a URL that answered with a web page, e.g. a login or error page)"
     return "binary data" if not _is_text(head) else "text"
 
 

@@ -114,6 +114,17 @@ def test_extension_lies(tmp_path):
     failed(q, "bad GLB magic", "PNG image")
 
 
+def test_a_git_lfs_pointer_and_a_web_page_are_named(tmp_path):
+    # a GitHub repository cloned without its LFS objects holds pointers where its models should be
+    p = tmp_path / "chair.fbx"
+    p.write_bytes(b"version https://git-lfs.github.com/spec/v1\n"
+                  b"oid sha256:4d7a214614ab2935c943f9e0ff69d22eadbb8f32b1258daaa5e2ca24d17e2393\nsize 12345\n")
+    failed(p, "not a mesh format", "Git LFS pointer", "git lfs pull")
+    q = tmp_path / "model.obj"
+    q.write_bytes(b"\n  <!DOCTYPE html>\n<html><head><title>Sign in</title></head></html>\n")
+    failed(q, "not a mesh format", "HTML page")
+
+
 def test_mesh_over_face_limit_is_filtered():
     record, mesh = run_one(SAMPLE_CORPUS / "ply/pcu_bunny_duplicates.ply", max_faces=1000)
     assert record["status"] == "filtered" and mesh is None
