@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from pxr import Sdf, Usd, UsdGeom, Vt
 
+from conftest import TEST_DATA
 from pipeline.errors import AssetError
 from pipeline.io.formats import AssetSource, usd
 from pipeline.io.gltf import resolver_for
@@ -130,6 +131,16 @@ def test_committed_scene_matches_its_glb(name):
     raw = load_asset(scene_path(name), max_bytes=MAX_BYTES)
     assert raw.format == "usd"
     assert raw.skipped_primitives == {"camera": 1, "light": 1}
+
+
+def test_a_crate_file_whose_meters_per_unit_is_a_float_keeps_its_unit():
+    # tinyusdz's cube.usdc (crate 0.8.0) stores metersPerUnit = 1 as a float; USD now asks for a double
+    # and refuses to read it through the stage, so the root layer's value is read instead (not the
+    # fallback of 0.01, which would make the 2 m cube 2 cm)
+    raw = load_asset(str(TEST_DATA / "scenes/usd/tinyusdz_cube.usdc"), max_bytes=MAX_BYTES)
+    assert raw.format == "usd" and len(raw.faces) == 12
+    np.testing.assert_allclose(raw.vertices.min(0), -1.0)
+    np.testing.assert_allclose(raw.vertices.max(0), 1.0)
 
 
 def test_authored_scene_by_hand(tmp_path):

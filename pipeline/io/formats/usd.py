@@ -55,7 +55,13 @@ import os
 import re
 
 import numpy as np
-from pxr import Ar, Pcp, Sdf, Tf, Usd, UsdGeom, UsdLux
+
+# an old crate file (0.7) is read as well as any; USD's note that it is deprecated, printed on every
+# such file, would be one line of noise per asset on a run's terminal (read when pxr loads)
+os.environ.setdefault("PXR_USDC_EMIT_DEPRECATION_WARNINGS", "0")
+os.environ.setdefault("TF_ENV_SETTING_ALERTS_ENABLED", "0")  # without the banner USD prints for a setting
+
+from pxr import Ar, Pcp, Sdf, Tf, Usd, UsdGeom, UsdLux  # noqa: E402 (after the setting above)
 
 from pipeline.errors import AssetError
 from pipeline.io.formats import AssetSource
@@ -146,12 +152,34 @@ def _open_stage(root, folder: str):
         raise AssetError(f"USD stage cannot be composed: {_one_line(err, folder)}") from None
 
 
-def _stage_root(stage) -> np.ndarray:
-    """The up axis and unit of the stage to +Y up metres (4x4)."""
-    mpu = float(UsdGeom.GetStageMetersPerUnit(stage))
+def _stage_metadatum(stage, getter, key: str):
+    """``getter(stage)`` (UsdGeom's reading of a stage metadatum, with USD's fallback), or the root
+    layer's authored value where USD refuses its type: old crate files (0.7) store ``metersPerUnit``
+    as a float where USD now asks for a double."""
+    try:
+        return getter(stage)
+    except Tf.ErrorException as err:
+        root = stage.GetRootLayer().pseudoRoot
+        if root.HasInfo(key):
+            return root.GetInfo(key)
+        raise AssetError(f"USD stage {key} cannot be read: {_one_line(err, '')}") from None
+
+
+def _meters_per_unit(stage) -> float:
+    value = _stage_metadatum(stage, UsdGeom.GetStageMetersPerUnit, "metersPerUnit")
+    try:
+        mpu = float(value)
+    except (TypeError, ValueError):
+        raise AssetError(f"USD stage metersPerUnit is {value!r}: it must be a positive number") from None
     if not (math.isfinite(mpu) and mpu > 0):
         raise AssetError(f"USD stage metersPerUnit is {mpu}: it must be a positive number")
-    return up_axis_matrix(str(UsdGeom.GetStageUpAxis(stage))) @ scale_matrix(mpu)
+    return mpu
+
+
+def _stage_root(stage) -> np.ndarray:
+    """The up axis and unit of the stage to +Y up metres (4x4)."""
+    up = str(_stage_metadatum(stage, UsdGeom.GetStageUpAxis, "upAxis"))
+    return up_axis_matrix(up) @ scale_matrix(_meters_per_unit(stage))
 
 
 class _Layers:
@@ -286,12 +314,15 @@ class _Units:
     @classmethod
     def of(cls, stage, layers: _Layers):
         """None where every layer is in the stage's unit (no prim needs a correction)."""
-        default = float(UsdGeom.GetStageMetersPerUnit(stage))
+        default = _meters_per_unit(stage)
         meters = {}
         for identifier, layer in layers.opened.items():
             root = layer.pseudoRoot
             if root.HasInfo("metersPerUnit"):
-                meters[identifier] = float(root.GetInfo("metersPerUnit"))
+                try:
+                    meters[identifier] = float(root.GetInfo("metersPerUnit"))
+                except (TypeError, ValueError):
+                    pass  # not a number: the layer is taken to be in the stage's unit
         if all(m == default for m in meters.values()) or not (math.isfinite(default) and default > 0):
             return None
         return cls(meters, default, UsdGeom.XformCache(TIME))
