@@ -373,6 +373,11 @@ bpy.ops.wm.read_factory_settings(use_empty=True)
 heavy = cube("Heavy", (0, 0, 0)).modifiers.new("subsurf", "SUBSURF")
 heavy.levels, heavy.render_levels = 0, 11  # 25 M quads when rendered: several GB
 bpy.ops.wm.save_as_mainfile(filepath=os.path.join(root, "heavy.blend"))
+
+bpy.ops.wm.read_factory_settings(use_empty=True)
+cube("Kept", (0, 0, 0))
+bpy.context.view_layer.use = False  # its only layer not rendered (as in Blender 2.7x template files)
+bpy.ops.wm.save_as_mainfile(filepath=os.path.join(root, "no_render_layer.blend"))
 '''
 
 
@@ -382,7 +387,8 @@ def authored(needs_blender, tmp_path_factory):
     4.5's large block headers), its library ``asset/libs/lib.blend`` (zstd) and Alembic cache
     ``asset/caches/scene.abc`` and, outside the asset's folder, ``outside/secret.blend``,
     ``secret.abc``, ``secret.obj`` and ``tex.png`` that it names by absolute paths; and
-    ``heavy.blend``, a cube whose render-level subdivision needs gigabytes."""
+    ``heavy.blend``, a cube whose render-level subdivision needs gigabytes; ``no_render_layer.blend``,
+    a cube in a scene whose only view layer is not rendered."""
     root = tmp_path_factory.mktemp("blender_scene")
     script = root / "author.py"
     script.write_text(AUTHOR)
@@ -455,7 +461,40 @@ def test_library_that_does_not_trace_is_left_out(needs_blender, authored, monkey
     assert len(_near(raw.vertices, (10, 0, 0))) == 0
 
 
+def test_a_scene_whose_only_layer_is_not_rendered_is_read(needs_blender, authored):
+    raw = load_asset(str(authored / "no_render_layer.blend"), max_bytes=BIG)
+    assert len(raw.faces) == 12
+
+
+def test_a_crash_on_a_newer_file_says_which_blender_saved_it(needs_blender, monkeypatch, tmp_path):
+    data = open(scene_path("scene.blend"), "rb").read()
+    assert data.startswith(b"BLENDER-v405")
+    newer = tmp_path / "newer.blend"
+    newer.write_bytes(b"BLENDER-v502" + data[12:])  # as if Blender 5.2 had saved it
+    monkeypatch.setenv(blender.FAULT_ENV, "abort")
+    with pytest.raises(AssetError, match=r"Blender crashed \(SIGABRT\) while reading the file; the file was saved "
+                                         r"by Blender 5\.2, newer than the Blender 4\.5.* that LATO_BLENDER names"):
+        load_asset(str(newer), max_bytes=BIG)
+    with pytest.raises(AssetError) as same:  # a file of the Blender's own version: nothing said of versions
+        load_asset(scene_path("scene.blend"), max_bytes=BIG)
+    assert "crashed (SIGABRT)" in str(same.value) and "saved by" not in str(same.value)
+
+
+def test_a_crash_under_a_memory_limit_is_not_blamed_on_memory_unless_blender_ran_out(needs_blender, monkeypatch):
+    monkeypatch.setenv(blender.FAULT_ENV, "abort")
+    retire_children()  # children forked from now on see the fault switched on
+    try:
+        with pytest.raises(AssetError, match=r"Blender crashed \(SIGABRT\) while reading the file") as err:
+            run_guarded(_read_faces, scene_path("scene.blend"), limits=GuardLimits(timeout_s=120,
+                                                                                  max_memory_bytes=4 << 30))
+        assert "memory" not in str(err.value)
+    finally:
+        monkeypatch.delenv(blender.FAULT_ENV)
+        retire_children()
+
+
 def test_guarded_asset_memory_limit_holds_for_blender(needs_blender, authored):
-    with pytest.raises(AssetError, match=r"Blender crashed .*under the per-asset memory limit, --max-memory-gb"):
+    with pytest.raises(AssetError, match=r"Blender crashed .* \(out of the \d+ MiB left to the asset under the "
+                                         r"per-asset memory limit, --max-memory-gb\): Malloc returns null"):
         run_guarded(_read_faces, str(authored / "heavy.blend"), limits=GuardLimits(timeout_s=120,
                                                                                   max_memory_bytes=1 << 30))

@@ -83,6 +83,10 @@ _MAX_IDLE = 4  # idle workers kept per process (about 250 MB each)
 _MAX_SERVED = 200  # assets before a worker is replaced (Blender's memory is not all handed back)
 
 
+# what Blender (its allocator, C++ or Python) writes when memory runs out
+_OUT_OF_MEMORY = ("Malloc returns null", "std::bad_alloc", "MemoryError", "Cannot allocate memory")
+
+
 def configured() -> bool:
     """True when ``LATO_BLENDER`` names an executable file."""
     exe = os.environ.get(ENV, "")
@@ -105,19 +109,35 @@ def read(source, fmt: str = "blend") -> RawMesh:
         os.mkdir(out)
         skipped: dict[str, int] = {}
         if fmt == "blend":
-            path, clear = _Staging(worker, source, inputs, skipped).stage()
+            staging = _Staging(worker, source, inputs, skipped)
+            path, clear = staging.stage()
         else:
             path, clear = _stage_file(source, fmt, inputs), []
         request = {"op": "read", "path": path, "format": fmt, "out": out, "clear": clear}
         if os.environ.get(FAULT_ENV):
             request["fault"] = os.environ[FAULT_ENV]
-        reply = worker.ask(request)
+        newer = _newer_than_blender(staging.version if fmt == "blend" else None, worker.ready)
+        try:
+            reply = worker.ask(request)
+        except AssetError as err:
+            raise AssetError(f"{err}{newer}") from None
         if not reply.get("ok"):
-            raise AssetError(f"Blender could not read the file: {_reason(reply, inputs)}")
+            raise AssetError(f"Blender could not read the file: {_reason(reply, inputs)}{newer}")
         return _build(reply, out, fmt, skipped)
     finally:
         worker.end_request()
         _POOL.release(worker)
+
+
+def _newer_than_blender(version, ready: dict) -> str:
+    """What to add to a failure's reason when the .blend (saved by ``version``, 405 for 4.5) is newer
+    than the Blender reading it (a Blender reads older files; newer ones only in part, and can crash)."""
+    own = ready.get("version")
+    if not (isinstance(version, int) and isinstance(own, int) and version > own):
+        return ""
+    return (f"; the file was saved by Blender {version // 100}.{version % 100}, newer than the Blender "
+            f"{ready.get('blender', '')} that {ENV} names, which may not read it: point {ENV} at a Blender "
+            f"of {version // 100}.{version % 100} or later")
 
 
 def _not_configured() -> str:
@@ -216,6 +236,7 @@ class _Staging:
         self.budget = source.max_bytes  # what the uncompressed .blend files may add up to (--max-bytes)
         self.staged: dict[str, str | None] = {}  # asset-relative name -> 'library' (traced), 'cache' or None
         self.clear: list[dict] = []
+        self.version: int | None = None  # the Blender version that saved the .blend (405 for 4.5)
 
     def stage(self) -> tuple[str, list[dict]]:
         """The path of the staged .blend and the ``clear`` list of the read request."""
@@ -241,6 +262,8 @@ class _Staging:
                 raise AssetError(self._trace_failure(reply))
             return False
         self.budget -= int(reply["size"])
+        if name == self.root:
+            self.version = reply.get("version")
         base, spans = posixpath.dirname(name), []
         for ref in reply["references"]:
             if self._follow(ref, base):
@@ -421,19 +444,23 @@ class _Worker:
             what = f"crashed ({signal.Signals(-code).name})" if -code in signal.valid_signals() else "crashed"
         else:
             what = f"exited with status {code}"
+        out_of_memory = any(sign in text for text in tail for sign in _OUT_OF_MEMORY)
+        left = (f"the {self.memory / 2**20:.0f} MiB left to the asset under the per-asset memory limit, "
+                "--max-memory-gb") if self.memory is not None else ""
         limit = ""
-        if self.memory is not None and -code in (signal.SIGSEGV, signal.SIGABRT, signal.SIGKILL):
-            limit = (f" (probably over the {self.memory / 2**20:.0f} MiB left to the asset under the per-asset "
-                     "memory limit, --max-memory-gb)")
-        return f"Blender {what} while {doing}" + limit + (f": {tail}" if tail else "")
+        if out_of_memory:
+            limit = f" (out of {left})" if left else " (out of memory)"
+        elif left and code == -signal.SIGKILL:
+            limit = f" (probably over {left})"
+        return f"Blender {what} while {doing}" + limit + (f": {tail[-1][:300]}" if tail else "")
 
-    def _log_tail(self) -> str:
+    def _log_tail(self) -> list[str]:
+        """The last lines Blender wrote to its log (at most 4 KiB)."""
         if self.log < 0:
-            return ""
+            return []
         size = os.fstat(self.log).st_size
         text = os.pread(self.log, 4096, max(0, size - 4096)).decode("utf-8", "replace")
-        lines = [ln.strip() for ln in text.splitlines() if ln.strip() and not ln.startswith("Freeing memory")]
-        return lines[-1][:300] if lines else ""
+        return [ln.strip() for ln in text.splitlines() if ln.strip() and not ln.startswith("Freeing memory")]
 
     def stop(self) -> None:
         if self.proc is not None:

@@ -13,7 +13,7 @@ Blender, so it runs here only) when installed. Started by ``pipeline.io.formats.
   files are read only from Blender's and Python's own folders and the system's (``/usr``, ``/lib*``,
   ``/etc``, ``/proc``, ``/sys``), and read or written only in FOLDER, the caller's private folder (a
   path named inside a file cannot reach anything else);
-- it first answers ``{"ready", "blender", "python" (its interpreter), "bat" (BAT's version, or null
+- it first answers ``{"ready", "blender", "version" (``100 * major + minor``), "python" (its interpreter), "bat" (BAT's version, or null
   when BAT is not importable), "landlock" (the ABI in force, 0: unconfined)}``; then requests are
   JSON lines on stdin, each reply one JSON line on the original stdout (Blender's own messages go to
   stderr), ``{"ok": false, "reason"}`` on failure:
@@ -24,7 +24,8 @@ Blender, so it runs here only) when installed. Started by ``pipeline.io.formats.
   modifiers' caches and bakes, point caches, a mesh's external data, sequencer strips; packed data
   left out), one file only (BAT's own tracer would open the libraries by their paths):
   ``{"references": [{"value" (as written), "kind" ('library', 'cache' or 'file'), "spans" ([offset,
-  size] of the bytes that hold it)}], "size"}``;
+  size] of the bytes that hold it)}], "size", "version" (the Blender version that saved it, 405
+  for 4.5)}``;
 - ``{"op": "read", "path", "format", "out", "clear"}``: ``clear`` is ``[{"path", "spans"}]``, the
   references to make empty (their bytes zeroed) in the private copies before Blender opens them;
   the reply is ``{"ok": true, "scale_length", "frame", "geometries", "instances", "skipped"}`` with
@@ -91,8 +92,9 @@ def main(argv: list[str]) -> int:
     if "--memory" in args:
         _limit_memory(int(args["--memory"]))
     confined = _confine(os.path.realpath(args["--dir"]), bpy)
-    _send(replies, {"ready": True, "blender": bpy.app.version_string, "python": sys.executable, "bat": bat,
-                    "landlock": confined})
+    version = 100 * bpy.app.version[0] + bpy.app.version[1]  # as a .blend header writes it: 405 is 4.5
+    _send(replies, {"ready": True, "blender": bpy.app.version_string, "version": version,
+                    "python": sys.executable, "bat": bat, "landlock": confined})
     for line in sys.stdin:
         _send(replies, _handle(bpy, json.loads(line), confined))
     return 0
@@ -241,6 +243,7 @@ def _prepare_render(bpy, scene) -> None:
     r.resolution_percentage = 100
     r.use_compositing = r.use_sequencer = r.use_freestyle = r.use_multiview = False
     r.use_single_layer = True
+    bpy.context.view_layer.use = True  # the one layer rendered, even where the file turned its rendering off
     r.use_motion_blur = False
 
 
@@ -339,9 +342,10 @@ def _trace(path: str, max_bytes: int) -> dict:
                 _replace_with_uncompressed(bfile.fileobj, path)
             references = _references(bfile)
             size = bfile.fileobj.seek(0, os.SEEK_END)
+            version = int(bfile.header.version)
     finally:
         resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
-    return {"references": references, "size": size}
+    return {"references": references, "size": size, "version": version}
 
 
 def _replace_with_uncompressed(fileobj, path: str) -> None:
