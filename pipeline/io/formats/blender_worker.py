@@ -13,8 +13,9 @@ Blender, so it runs here only) when installed. Started by ``pipeline.io.formats.
   files are read only from Blender's and Python's own folders and the system's (``/usr``, ``/lib*``,
   ``/etc``, ``/proc``, ``/sys``), and read or written only in FOLDER, the caller's private folder (a
   path named inside a file cannot reach anything else);
-- it first answers ``{"ready", "blender", "version" (``100 * major + minor``), "python" (its interpreter), "bat" (BAT's version, or null
-  when BAT is not importable), "landlock" (the ABI in force, 0: unconfined)}``; then requests are
+- it first answers ``{"ready", "blender", "version" (``100 * major + minor``), "python" (its
+  interpreter), "bat" (BAT's version, or null when BAT is not importable), "landlock" (the ABI in
+  force, 0: unconfined)}``; then requests are
   JSON lines on stdin, each reply one JSON line on the original stdout (Blender's own messages go to
   stderr), ``{"ok": false, "reason"}`` on failure:
 - ``{"op": "trace", "path", "max_bytes"}``: the .blend at ``path`` opened with BAT (never with
