@@ -25,7 +25,8 @@ read here, without extracting the archive:
   decompressor checkpoints every ``GZIP_SPAN`` bytes of the stream (``zlib``'s ``Decompress.copy``),
   so a member is read by decompressing from the checkpoint before it, not from the start: an archive
   of thousands of objects is read once, not once per object. A forked per-asset child inherits the
-  index its parent built.
+  index its parent built; every read is positional (``os.pread``), so the parent and its children,
+  which share the archive's open descriptor, never move each other's file offset.
 """
 
 from __future__ import annotations
@@ -123,12 +124,12 @@ class Archive:
         st = os.stat(path)
         self.stamp = (st.st_size, st.st_mtime_ns, st.st_ino)
         try:
+            raw = _PositionalFile(path)
             if self.kind == "zip":
-                self._zip = zipfile.ZipFile(path)
+                self._zip = zipfile.ZipFile(raw)
                 self.entries = {_norm(i.filename): _zip_entry(i) for i in self._zip.infolist()}
             else:
-                raw = open(path, "rb")
-                self._file = _SeekableGzip(raw, os.fstat(raw.fileno()).st_size) if self.kind == "tar.gz" else raw
+                self._file = _SeekableGzip(raw, raw.size) if self.kind == "tar.gz" else raw
                 with tarfile.open(fileobj=self._file, mode="r:") as tf:
                     self.entries = {_norm(m.name): _tar_entry(m) for m in tf}
         except AssetError:
@@ -192,6 +193,44 @@ def _zip_entry(info: zipfile.ZipInfo) -> _Entry:
 def _tar_entry(m: tarfile.TarInfo) -> _Entry:
     kind = "file" if m.isreg() else "link" if (m.issym() or m.islnk()) else "dir" if m.isdir() else "other"
     return _Entry(m.name, m.size, kind, m.offset_data)
+
+
+class _PositionalFile(io.RawIOBase):
+    """A read-only file whose reads never use the descriptor's shared offset (``os.pread`` at a position
+    of its own). A forked per-asset child inherits the archive's open descriptor, and with it the one
+    file offset the parent and every sibling move: seek-then-read from several processes would read
+    each other's bytes (a zip member then fails to inflate). Each process keeps its own position here."""
+
+    def __init__(self, path: str):
+        self._fd = os.open(path, os.O_RDONLY | getattr(os, "O_CLOEXEC", 0))
+        self.size = os.fstat(self._fd).st_size
+        self._pos = 0
+
+    def readable(self) -> bool:
+        return True
+
+    def seekable(self) -> bool:
+        return True
+
+    def tell(self) -> int:
+        return self._pos
+
+    def seek(self, offset: int, whence: int = 0) -> int:
+        base = {0: 0, 1: self._pos, 2: self.size}[whence]
+        self._pos = max(0, base + offset)
+        return self._pos
+
+    def readinto(self, b) -> int:
+        data = os.pread(self._fd, len(b), self._pos)
+        b[:len(data)] = data
+        self._pos += len(data)
+        return len(data)
+
+    def close(self) -> None:
+        if not self.closed and self._fd >= 0:
+            os.close(self._fd)
+            self._fd = -1
+        super().close()
 
 
 class _SeekableGzip(io.RawIOBase):

@@ -166,6 +166,35 @@ def test_member_paths_are_found_only_below_an_archive(tmp_path):
     assert archive.split_member("s3://bucket/a.zip/x.glb") is None
 
 
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_a_forked_child_and_its_parent_read_one_archive_at_once(tmp_path, fmt):
+    # a per-asset child inherits the archive's index and its open descriptor from the process that
+    # built it: reads by both at once must not move each other's file offset
+    repo = make_repo(tmp_path)
+    path = archive_repo(repo, fmt)
+    members = [(m, (repo / m).read_bytes()) for m in ("assets/chair.obj", "models/nested.glb")]
+    archive.open_archive(path)  # the index, built before the fork
+
+    def reads(order):  # each member in turn (a .tar.gz's reads then go back to its compressed bytes)
+        try:
+            return all(archive.read_member(f"{path}/{m}", 1 << 30) == want for _ in range(300) for m, want in order)
+        except AssetError:  # a member that fails to inflate: another process moved the offset
+            return False
+
+    pid = os.fork()
+    if pid == 0:  # the child: nothing of the test session runs after this
+        ok = False
+        try:
+            ok = reads(members)
+        finally:
+            os._exit(0 if ok else 1)
+    try:
+        parent_ok = reads(members[::-1])
+    finally:
+        _, status = os.waitpid(pid, 0)
+    assert parent_ok and os.waitstatus_to_exitcode(status) == 0
+
+
 def _xl_parquet(folder, paths):
     rows = [{"fileIdentifier": f"https://github.com/o/chairs/blob/main/{p.split('/', 3)[-1]}", "source": "github",
              "license": "MIT", "sha256": "0" * 64, "local_path": p} for p in paths]
