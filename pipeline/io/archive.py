@@ -320,6 +320,18 @@ _OPEN: OrderedDict[str, Archive] = OrderedDict()
 _OPEN_LOCK = threading.Lock()
 
 
+def _fresh_locks_in_child() -> None:
+    """A forked child's locks start free: a lock another thread of the parent held at the fork would
+    otherwise stay held in the child for ever (its every read of that archive would hang)."""
+    global _OPEN_LOCK
+    _OPEN_LOCK = threading.Lock()
+    for archive in _OPEN.values():
+        archive._lock = threading.Lock()
+
+
+os.register_at_fork(after_in_child=_fresh_locks_in_child)
+
+
 def open_archive(path: str) -> Archive:
     """The index of the archive at ``path``, built once per process while the file is unchanged."""
     key = os.path.realpath(path)

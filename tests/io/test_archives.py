@@ -3,6 +3,7 @@
 import io
 import os
 import shutil
+import signal
 import tarfile
 import zipfile
 
@@ -193,6 +194,24 @@ def test_a_forked_child_and_its_parent_read_one_archive_at_once(tmp_path, fmt):
     finally:
         _, status = os.waitpid(pid, 0)
     assert parent_ok and os.waitstatus_to_exitcode(status) == 0
+
+
+def test_a_child_forked_while_another_thread_reads_an_archive_reads_it_too(tmp_path):
+    repo = make_repo(tmp_path)
+    path = archive_repo(repo, "zip")
+    opened = archive.open_archive(path)
+    want = (repo / "assets/chair.obj").read_bytes()
+    with opened._lock:  # as if another thread of this process were inside a read at the fork
+        pid = os.fork()
+        if pid == 0:
+            ok = False
+            try:
+                signal.alarm(20)  # a lock held for ever would hang here
+                ok = archive.read_member(f"{path}/assets/chair.obj", 1 << 30) == want
+            finally:
+                os._exit(0 if ok else 1)
+    _, status = os.waitpid(pid, 0)
+    assert os.waitstatus_to_exitcode(status) == 0
 
 
 def _xl_parquet(folder, paths):
