@@ -183,7 +183,7 @@ def test_a_forked_child_and_its_parent_read_one_archive_at_once(tmp_path, fmt):
             return False
 
     pid = os.fork()
-    if pid == 0:  # the child: nothing of the test session runs after this
+    if pid == 0:  # the child: it leaves by os._exit, whatever happens, never back into pytest
         ok = False
         try:
             ok = reads(members)
