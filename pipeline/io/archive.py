@@ -195,16 +195,10 @@ def _tar_entry(m: tarfile.TarInfo) -> _Entry:
     return _Entry(m.name, m.size, kind, m.offset_data)
 
 
-class _PositionalFile(io.RawIOBase):
-    """A read-only file whose reads never use the descriptor's shared offset (``os.pread`` at a position
-    of its own). A forked per-asset child inherits the archive's open descriptor, and with it the one
-    file offset the parent and every sibling move: seek-then-read from several processes would read
-    each other's bytes (a zip member then fails to inflate). Each process keeps its own position here."""
+class _Positioned(io.RawIOBase):
+    """A read-only seekable stream that keeps its own position ``_pos`` (subclasses read from it)."""
 
-    def __init__(self, path: str):
-        self._fd = os.open(path, os.O_RDONLY | getattr(os, "O_CLOEXEC", 0))
-        self.size = os.fstat(self._fd).st_size
-        self._pos = 0
+    _pos = 0
 
     def readable(self) -> bool:
         return True
@@ -216,9 +210,31 @@ class _PositionalFile(io.RawIOBase):
         return self._pos
 
     def seek(self, offset: int, whence: int = 0) -> int:
-        base = {0: 0, 1: self._pos, 2: self.size}[whence]
-        self._pos = max(0, base + offset)
+        if whence == 1:
+            offset += self._pos
+        elif whence == 2:
+            offset += self._end()
+        elif whence != 0:
+            raise ValueError(f"whence {whence} is not 0, 1 or 2")
+        self._pos = max(0, offset)
         return self._pos
+
+    def _end(self) -> int:
+        raise NotImplementedError
+
+
+class _PositionalFile(_Positioned):
+    """A read-only file whose reads never use the descriptor's shared offset (``os.pread`` at a position
+    of its own). A forked per-asset child inherits the archive's open descriptor, and with it the one
+    file offset the parent and every sibling move: seek-then-read from several processes would read
+    each other's bytes (a zip member then fails to inflate). Each process keeps its own position here."""
+
+    def __init__(self, path: str):
+        self._fd = os.open(path, os.O_RDONLY | getattr(os, "O_CLOEXEC", 0))
+        self.size = os.fstat(self._fd).st_size
+
+    def _end(self) -> int:
+        return self.size
 
     def readinto(self, b) -> int:
         data = os.pread(self._fd, len(b), self._pos)
@@ -233,7 +249,7 @@ class _PositionalFile(io.RawIOBase):
         super().close()
 
 
-class _SeekableGzip(io.RawIOBase):
+class _SeekableGzip(_Positioned):
     """A gzip stream read forward once, then seekable anywhere: decompressor checkpoints every
     ``GZIP_SPAN`` output bytes (compressed offset, output offset, a copy of zlib's state).
 
@@ -251,22 +267,8 @@ class _SeekableGzip(io.RawIOBase):
         self._raw.seek(cpos)
         self._d, self._cpos, self._opos, self._buf, self._ended = state.copy(), cpos, opos, b"", False
 
-    def readable(self) -> bool:
-        return True
-
-    def seekable(self) -> bool:
-        return True
-
-    def tell(self) -> int:
-        return self._pos
-
-    def seek(self, offset: int, whence: int = 0) -> int:
-        if whence == 1:
-            offset += self._pos
-        elif whence != 0:
-            raise OSError("seek from the end of a gzip stream is not supported")
-        self._pos = max(0, offset)
-        return self._pos
+    def _end(self) -> int:
+        raise OSError("seek from the end of a gzip stream is not supported")
 
     def read(self, n: int = -1) -> bytes:
         k = max(i for i, p in enumerate(self._points) if p[1] <= self._pos)
