@@ -224,7 +224,8 @@ def quiet_monitoring():
 def _setup_plugin(setup: Callable[[], None] | None, local: bool = False):
     """A WorkerPlugin that calls ``setup()`` (when given) in the worker process's main thread; with
     ``local`` (a LocalCluster's workers, whose log is the driver's stderr) it also drops the worker's
-    'Compute Failed' log of a task that raised (``_DropComputeFailed``).
+    'Compute Failed' log of a task that raised and its log of a heartbeat that found the scheduler
+    closing (``_DropComputeFailed``).
 
     Tasks run in the worker's executor thread. Setup code that must own thread-bound state should
     run here instead: for example whichever thread first imports pymeshlab owns the Qt objects its
@@ -250,12 +251,18 @@ def _setup_plugin(setup: Callable[[], None] | None, local: bool = False):
 
 
 class _DropComputeFailed(logging.Filter):
-    """A task's exception reaches the driver, which reports it (one line for a store or a disk that
-    failed, the traceback for anything else): the worker's multi-line 'Compute Failed' log of it, on
-    the same terminal, is dropped."""
+    """What a LocalCluster's worker would print on the driver's terminal that the driver says itself:
+
+    - a task's exception reaches the driver, which reports it (one line for a store or a disk that
+      failed, the traceback for anything else): the worker's multi-line 'Compute Failed' log of it;
+    - a heartbeat that finds the scheduler gone, with its traceback: the driver owns that scheduler,
+      so it is gone only when the driver closes the cluster (a worker beats once more while the
+      scheduler closes) or has died itself."""
+
+    _DROPPED = ("Compute Failed", "Failed to communicate with scheduler during heartbeat")
 
     def filter(self, record: logging.LogRecord) -> bool:
-        return not str(record.msg).startswith("Compute Failed")
+        return not str(record.msg).startswith(self._DROPPED)
 
 
 def _outcome(fut):

@@ -121,6 +121,31 @@ def test_a_local_clusters_workers_leave_a_failed_task_to_the_driver_to_report(ca
     assert "Compute Failed" not in err and "task 1 failed" not in err, err
 
 
+def _heartbeat_finds_the_scheduler_gone(_):
+    import logging
+
+    try:
+        raise OSError("Stream is closed")
+    except OSError:  # what distributed.worker.Worker.heartbeat logs when the scheduler's comm closed
+        logging.getLogger("distributed.worker").exception("Failed to communicate with scheduler during heartbeat.")
+    return 0
+
+
+def test_a_local_clusters_workers_do_not_print_a_heartbeat_that_finds_the_scheduler_closing(capfd):
+    """At close a worker may beat once more while the scheduler closes; Dask logs that with a
+    traceback, on the driver's terminal for a LocalCluster's workers: dropped there."""
+    from pipeline.run.executors import DaskExecutor
+
+    ex = DaskExecutor(n_workers=1)
+    try:
+        assert list(ex.map_unordered(_heartbeat_finds_the_scheduler_gone, [1])) == [(1, 0)]
+        time.sleep(0.5)  # the worker's log, had it written one
+    finally:
+        ex.close()
+    err = capfd.readouterr().err
+    assert "during heartbeat" not in err and "Stream is closed" not in err, err
+
+
 def _wait_for_records(out: Path, stage: str, n: int, proc, timeout=120):
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
