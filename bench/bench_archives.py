@@ -25,6 +25,7 @@ import sys
 import tarfile
 import tempfile
 import time
+from collections import Counter
 
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -87,9 +88,7 @@ def main() -> None:
                            check=True, stdout=subprocess.DEVNULL)
             seconds = time.perf_counter() - start
             results[layout] = rows(out), digests(out, "meshes"), digests(out, "shards")
-            counts = {}
-            for r in results[layout][0].values():
-                counts[r["status"]] = counts.get(r["status"], 0) + 1
+            counts = Counter(r["status"] for r in results[layout][0].values())
             print(f"{layout:7} {seconds:6.1f} s  " + ", ".join(f"{v} {k}" for k, v in sorted(counts.items())))
         base = results["files"]
         for layout in ("zip", "tar.gz"):

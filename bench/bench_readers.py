@@ -48,9 +48,7 @@ def blender_meshes(paths: list[str], out: str) -> None:
     listing = os.path.join(out, "list.txt")
     with open(listing, "w") as fh:
         fh.write("\n".join(paths) + "\n")
-    script = os.path.join(REPO, "bench", "blender_import_dump.py")
-    cmd = ([exe, "--background", "--factory-startup", "--python", script, "--", listing, out]
-           if blender._is_blender_executable(exe) else [exe, script, listing, out])
+    cmd = blender.script_command(exe, os.path.join(REPO, "bench", "blender_import_dump.py"), [listing, out])
     subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 

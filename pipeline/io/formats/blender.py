@@ -108,15 +108,17 @@ def read(source, fmt: str = "blend") -> RawMesh:
         os.mkdir(inputs)
         os.mkdir(out)
         skipped: dict[str, int] = {}
+        saved_by = None  # the Blender version that saved a .blend
         if fmt == "blend":
             staging = _Staging(worker, source, inputs, skipped)
             path, clear = staging.stage()
+            saved_by = staging.version
         else:
             path, clear = _stage_file(source, fmt, inputs), []
         request = {"op": "read", "path": path, "format": fmt, "out": out, "clear": clear}
         if os.environ.get(FAULT_ENV):
             request["fault"] = os.environ[FAULT_ENV]
-        newer = _newer_than_blender(staging.version if fmt == "blend" else None, worker.ready)
+        newer = _newer_than_blender(saved_by, worker.ready)
         try:
             reply = worker.ask(request)
         except AssetError as err:
@@ -494,10 +496,16 @@ def _command(exe: str, folder: str, memory: int | None) -> list[str]:
     args = ["--parent", str(os.getpid()), "--dir", folder]
     if memory is not None:
         args += ["--memory", str(memory)]
+    return script_command(exe, WORKER, args)
+
+
+def script_command(exe: str, script: str, args: list[str]) -> list[str]:
+    """The command that runs the Python file ``script`` with ``args`` in ``exe``, a Blender executable
+    (in the background, factory settings, exit status 1 when the script raises) or a Python with bpy."""
     if _is_blender_executable(exe):
-        return [exe, "--background", "--factory-startup", "--python-exit-code", "1", "--python", WORKER, "--", *args]
-    # -E: no PYTHONPATH (the project must never be importable there); -P: not the worker's own folder
-    return [exe, "-E", "-P", WORKER, *args]
+        return [exe, "--background", "--factory-startup", "--python-exit-code", "1", "--python", script, "--", *args]
+    # -E: no PYTHONPATH (the project must never be importable there); -P: not the script's own folder
+    return [exe, "-E", "-P", script, *args]
 
 
 def _memory_left() -> int | None:
